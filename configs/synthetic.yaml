@@ -11,6 +11,10 @@ data:
         num_logs: 8
         frames_per_log: 50
         seed: 0
+        # Ray-cast frames are kept on disk (about 600 MB for these 400 frames) and read back:
+        # training reads every frame 5 times per epoch (sweep stacking), and simulating a frame
+        # costs about 60 ms, which made the data pipeline 2.5x slower than the training step.
+        cache_dir: runs/synthetic_cache
     splits:
       train: [synth-000, synth-001, synth-002, synth-003, synth-004, synth-005]
       val: [synth-006, synth-007]

@@ -16,7 +16,8 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 def test_default_config_parses_and_splits_are_valid():
     cfg = load_config(CONFIGS / "synthetic.yaml")
     spec = source_spec(cfg)
-    assert spec == SourceSpec("synthetic", None, {"num_logs": 8, "frames_per_log": 50, "seed": 0})
+    assert spec == SourceSpec("synthetic", None, {"num_logs": 8, "frames_per_log": 50, "seed": 0,
+                                         "cache_dir": "runs/synthetic_cache"})
     sp = splits(cfg)
     assert set(sp) >= {"train", "val"}
     assert not set(sp["train"]) & set(sp["val"])

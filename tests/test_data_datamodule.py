@@ -289,8 +289,9 @@ def test_user_mistakes_name_the_problem(source, labels, tmp_path):
     with pytest.raises(ConfigError, match="'train'"):
         dm.setup("fit")
     dm = make_dm(source, None)
-    with pytest.raises(ConfigError, match="labels"):
-        dm.setup("fit")
+    dm.setup("fit")  # no labels yet: legal until training starts (a callback may set them)
+    with pytest.raises(ConfigError, match="data.labels is required"):
+        dm.train_dataloader()
     partial = LabelStore(tmp_path / "partial")
     partial.write("log_a", [label_boxes(t) for t in range(3)])
     dm = make_dm(source, str(tmp_path / "partial"), val_split=None)

@@ -8,6 +8,7 @@ one-process prediction bit for bit.
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -231,3 +232,53 @@ def test_sync_batchnorm_converts_every_batchnorm():
     synced = TorchSyncBatchNorm().apply(net)
     assert n_bn > 0
     assert sum(isinstance(m, torch.nn.SyncBatchNorm) for m in synced.modules()) == n_bn
+
+
+def test_ddp_selftrain_rank_zero_writes_the_run_every_rank_trains_and_predicts(tmp_path):
+    # Two logs to train on (one per rank when predicting) and one to validate on (rank 1 gets no
+    # frames there). Rank 1 is started by Lightning at rank 0's first fit and re-runs the
+    # driver: it skips the finished seed/refine steps, joins every fit/predict/eval, and waits
+    # for rank 0 to record each step.
+    cfg = yaml.safe_load(SMOKE.read_text())
+    args = cfg["data"]["init_args"]
+    args["source"]["options"]["num_logs"] = 3
+    args["splits"] = {"train": ["synth-000", "synth-001"], "val": ["synth-002"]}
+    config = tmp_path / "ddp.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    run = tmp_path / "run"
+    out = oyster("selftrain", "--config", str(config), "--rounds", "1", "--run_dir", str(run),
+                 "--set", "score_threshold=0", *DDP, cwd=tmp_path)
+    state = json.loads((run / "state.json").read_text())
+    steps = ["round_0/seed", "round_0/refine", "round_0/fit", "round_0/predict", "round_0/eval",
+             "round_1/refine", "round_1/fit", "round_1/predict", "round_1/eval", "round_2/eval"]
+    assert state["completed"] == steps
+    # the Trainer stages ran in two processes; seeding, refinement and scoring in one
+    collective = [s for s in steps if s.split("/")[1] in ("fit", "predict")
+                  or s in ("round_0/eval", "round_1/eval")]
+    assert state["processes"] == {s: 2 for s in collective}
+    # each rank wrote the labels of its own training log, in every round
+    assert out.count("oyster predict (rank 1): wrote") == 2
+    assert out.count("oyster selftrain: round_0/seed") == 1
+    for k in (1, 2):
+        labels = LabelStore(run / f"round_{k}" / "labels")
+        assert labels.logs() == ["synth-000", "synth-001"]
+        assert all(len(b) > 0 for log in labels.logs() for b in labels.read(log))
+    report = (run / "report.md").read_text()
+    assert "round 1 (self-training)" in report
+    assert not list(run.rglob(".tmp")) and not (run / "failed.json").exists()
+
+
+def test_sync_batchnorm_on_cpu_is_refused_with_a_message_naming_the_option():
+    from lightning.pytorch.plugins import TorchSyncBatchNorm
+
+    from oyster.errors import ConfigError
+    from oyster.models import DetectorModule
+
+    module = DetectorModule(network={"stem_channels": 8, "stem_layers": 1,
+                                     "stage_blocks": [1, 1, 1], "stage_widths": [8, 8, 8],
+                                     "fpn_channels": 8, "cls_channels": 8, "reg_channels": 8,
+                                     "head_layers": 1})
+    module.on_fit_start()  # plain BatchNorm: fine on CPU
+    TorchSyncBatchNorm().apply(module)
+    with pytest.raises(ConfigError, match="--trainer.sync_batchnorm false"):
+        module.on_fit_start()

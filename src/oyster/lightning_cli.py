@@ -104,11 +104,11 @@ def main(args: Sequence[str] | None = None) -> int:
     try:
         cli(argv)
     finally:
-        _close_process_group()
+        close_process_group()
     return 0
 
 
-def _close_process_group() -> None:
+def close_process_group() -> None:
     """Destroy the DDP process group this run created, if any, before the process exits.
 
     Left alive, gloo's background threads can still be running at interpreter shutdown, and the

@@ -36,13 +36,18 @@ def experiments(
     """
     import argparse
 
+    from oyster.lightning_cli import close_process_group
     from oyster.selftrain.cli import apply_overrides, load_experiment_config, settings_overrides
     from oyster.selftrain.experiments import run_suite
 
     cfg = apply_overrides(load_experiment_config(config), list(override or []))
     ns = argparse.Namespace(preset=preset, set=list(set or []), rounds=None, labeler=None,
                             init=None, long_refine=None)
-    rows = run_suite(suite, cfg, out, only=only, settings=settings_overrides(ns),
-                     force_new_round=force_new_round)
-    print(f"oyster experiments: {len(rows)} rows -> {out}/comparison.md")
+    try:
+        rows = run_suite(suite, cfg, out, only=only, settings=settings_overrides(ns),
+                         force_new_round=force_new_round)
+    finally:
+        close_process_group()
+    if rows:
+        print(f"oyster experiments: {len(rows)} rows -> {out}/comparison.md")
     return rows

@@ -434,6 +434,16 @@ class OysterDataModule(L.LightningDataModule):
             ray_drop=None, with_gt=True, seed=self.seed, spec=spec,
         )
 
+    def set_training_labels(self, labels: str | os.PathLike[str],
+                            train_region: Region | None = None) -> None:
+        """Train on another label store (and region; None → the whole grid) from the next
+        training loader on: the callback form of self-training swaps each round's targets in
+        between epochs (:class:`oyster.selftrain.SelfTrainingCallback`)."""
+        self.labels = str(labels)
+        self.train_grid = self.grid if train_region is None else self.grid.with_region(
+            train_region)
+        self.datasets.pop("train", None)
+
     def setup(self, stage: str | None = None) -> None:
         """Build the source and the datasets the ``stage`` needs (fit, validate, test, predict).
 
@@ -453,7 +463,9 @@ class OysterDataModule(L.LightningDataModule):
                 continue
             if stage is None and self.splits is not None and split not in self.splits:
                 continue
-            if stage is None and kind == "train" and self.labels is None:
+            if kind == "train" and self.labels is None:
+                # An error only when training starts (train_dataloader): until then a callback
+                # may still set the labels (set_training_labels).
                 continue
             self.datasets[kind] = self._dataset(split, kind)
 
@@ -477,6 +489,10 @@ class OysterDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         if "train" not in self.datasets:
             self.setup("fit")
+        if "train" not in self.datasets:  # no labels or no split: say which
+            if self.train_split is None:
+                raise ConfigError("data.train_split is null: no logs to train on")
+            self.datasets["train"] = self._dataset(self.train_split, "train")
         ds = self.datasets["train"]
         return self._loader("train", EpochSampler(len(ds), shuffle=self.shuffle, seed=self.seed))
 

@@ -232,6 +232,16 @@ class DetectorModule(L.LightningModule):
         }
         return losses, targets
 
+    def on_fit_start(self) -> None:
+        # Lightning has converted the BatchNorms by now (trainer.sync_batchnorm under DDP);
+        # PyTorch's SyncBatchNorm refuses CPU tensors with a message that names neither.
+        if self.device.type == "cpu" and any(
+                isinstance(m, torch.nn.SyncBatchNorm) for m in self.modules()):
+            raise ConfigError(
+                "trainer.sync_batchnorm is true but this fit runs on CPU, and PyTorch's "
+                "SyncBatchNorm runs on GPUs only: pass --trainer.sync_batchnorm false for CPU "
+                "DDP (the GPU configs configs/pandaset.yaml and configs/av2.yaml set it true)")
+
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         cls, reg = self(batch["bev"])
         losses, _ = self.compute_losses(cls, reg, batch)

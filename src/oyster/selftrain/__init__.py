@@ -2,6 +2,8 @@
 
 * :class:`SelfTrainingLoop` (:mod:`~oyster.selftrain.loop`): seed labels, then track / refine /
   retrain / predict per round, in a resumable run directory (:mod:`~oyster.selftrain.state`).
+* :class:`SelfTrainingCallback` (:mod:`~oyster.selftrain.callback`): the same rounds inside one
+  ``trainer.fit`` of the user's own Trainer (a thin adapter over the loop's steps).
 * :class:`SelfTrainSettings` and the paper's presets (:mod:`~oyster.selftrain.settings`).
 * the ablation rows M1-M6 and the baselines (:mod:`~oyster.selftrain.baselines`), run by
   :func:`run_suite` (:mod:`~oyster.selftrain.experiments`, ``oyster experiments``).
@@ -16,6 +18,7 @@ from typing import Any
 
 _LAZY = {
     "SelfTrainingLoop": "oyster.selftrain.loop",
+    "SelfTrainingCallback": "oyster.selftrain.callback",
     "SelfTrainSettings": "oyster.selftrain.settings",
     "PRESETS": "oyster.selftrain.settings",
     "run_suite": "oyster.selftrain.experiments",

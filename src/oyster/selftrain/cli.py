@@ -32,7 +32,8 @@ BUILTIN_DEFAULT: dict[str, Any] = {
         "class_path": "oyster.data.OysterDataModule",
         "init_args": {
             "source": {"name": "synthetic", "root": None,
-                       "options": {"num_logs": 8, "frames_per_log": 50, "seed": 0}},
+                       "options": {"num_logs": 8, "frames_per_log": 50, "seed": 0,
+                                   "cache_dir": "runs/synthetic_cache"}},
             "splits": {"train": [f"synth-{i:03d}" for i in range(6)],
                        "val": ["synth-006", "synth-007"]},
             "grid": {"region": {"x_min": 0.0, "x_max": 80.0, "y_min": -40.0, "y_max": 40.0},
@@ -138,18 +139,50 @@ def settings_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+# Fit-config sections that may also be set as `oyster fit` spells them (`--trainer.devices 2`).
+FIT_SECTIONS = ("trainer", "model", "data", "prediction", "seed_everything")
+
+
+def fit_style_overrides(tokens: Sequence[str], prog: str = "oyster selftrain") -> list[str]:
+    """``["--trainer.strategy", "ddp", "--trainer.devices=2"]`` → ``["trainer.strategy=ddp",
+    "trainer.devices=2"]`` (``--override`` items); anything else is an error naming it."""
+    out: list[str] = []
+    items = list(tokens)
+    i = 0
+    while i < len(items):
+        tok = items[i]
+        key, sep, value = tok[2:].partition("=") if tok.startswith("--") else ("", "", "")
+        if not key or key.split(".")[0] not in FIT_SECTIONS:
+            raise ConfigError(f"{prog}: unrecognised argument {tok!r} (fit-config values are "
+                              f"--{{{','.join(FIT_SECTIONS)}}}.KEY VALUE, or --override KEY=VALUE)")
+        if not sep:
+            if i + 1 >= len(items) or items[i + 1].startswith("--"):
+                raise ConfigError(f"{prog}: {tok} needs a value")
+            value = items[i + 1]
+            i += 1
+        out.append(f"{key}={value}")
+        i += 1
+    return out
+
+
 def run(argv: Sequence[str]) -> int:
     """``oyster selftrain [options]``; returns 0."""
-    args = parser().parse_args(list(argv))
+    args, extra = parser().parse_known_args(list(argv))
+    from oyster.lightning_cli import close_process_group
     from oyster.selftrain.loop import SelfTrainingLoop
 
-    config = apply_overrides(load_experiment_config(args.config), args.override)
+    overrides = [*fit_style_overrides(extra), *args.override]
+    config = apply_overrides(load_experiment_config(args.config), overrides)
     section = dict(config.get("selftrain") or {})
     section.update(settings_overrides(args))
     loop = SelfTrainingLoop(config, args.run_dir, settings=section,
                             force_new_round=args.force_new_round)
-    loop.run()
-    print(f"oyster selftrain: done; report {Path(args.run_dir) / 'report.md'}")
+    try:
+        loop.run()
+    finally:
+        close_process_group()
+    if loop.rank.is_zero:
+        print(f"oyster selftrain: done; report {Path(args.run_dir) / 'report.md'}")
     return 0
 
 

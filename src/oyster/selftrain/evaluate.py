@@ -59,7 +59,10 @@ def evaluate_store(
     from oyster.metrics import DetectionMetrics
 
     store = LabelStore(store_dir)
-    metric = DetectionMetrics(region=region, max_detections=max_detections)
+    # This process reads every frame itself: no sync with other ranks (under DDP rank 0 scores
+    # alone, and a sync would wait forever for ranks that are not computing).
+    metric = DetectionMetrics(region=region, max_detections=max_detections,
+                              sync_on_compute=False)
     used = False
     for log_id in log_ids:
         truth = gt.log(log_id)

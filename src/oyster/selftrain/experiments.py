@@ -75,11 +75,17 @@ def run_suite(
     base.update(settings or {})
     base_settings = coerce_settings(base)
     runs, rows = plan(suite, only, base_settings.rounds)
+    lead = True
     for run in runs:
-        print(f"oyster experiments: run {run.name} ({run.settings or 'base settings'})")
         cfg = copy.deepcopy(dict(config))
         cfg["selftrain"] = {**base, **run.settings}
-        SelfTrainingLoop(cfg, out / run.name, force_new_round=force_new_round).run()
+        loop = SelfTrainingLoop(cfg, out / run.name, force_new_round=force_new_round)
+        if lead:
+            print(f"oyster experiments: run {run.name} ({run.settings or 'base settings'})")
+        loop.run()
+        lead = loop.rank.is_zero
+    if not lead:  # a rank > 0 of a DDP run: rank 0 writes the table
+        return []
     return write_comparison(out, suite, rows, runs)
 
 

@@ -21,6 +21,10 @@ Trainer re-used across ``fit`` calls is unreliable). Each round ``k`` is a fixed
 
 Every step is seeded from the run seed (``seed_everything`` of the config), the round index and the
 step, so a resumed run computes exactly what an uninterrupted one would (on CPU).
+
+Under DDP (``trainer.strategy: ddp``, ``trainer.devices: N``) every process runs this driver; the
+fit, predict and detector-eval steps run in all of them, everything else on rank 0 alone
+(:mod:`oyster.selftrain.ranks`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,14 @@ from lightning.pytorch.callbacks import Callback
 
 from oyster.errors import ConfigError, DataError
 from oyster.geometry import points_in_boxes
+from oyster.selftrain.ranks import (
+    ProcessRank,
+    StepFollower,
+    clear_failure,
+    obviously_single,
+    trainer_rank,
+    write_failure,
+)
 from oyster.selftrain.settings import SelfTrainSettings, coerce_settings
 from oyster.selftrain.state import RunDir, atomic_write_json, remove
 from oyster.structures import Boxes, Region
@@ -209,6 +221,7 @@ class SelfTrainingLoop:
         if self.train_split is None:
             raise ConfigError("selftrain needs data.init_args.train_split (the logs to label)")
         self._splits = splits
+        self.rank = ProcessRank()  # this process's rank, known once run() starts
 
     # -- bookkeeping -----------------------------------------------------------------------
     def steps(self) -> list[tuple[str, Callable[[], None]]]:
@@ -225,7 +238,30 @@ class SelfTrainingLoop:
         out.append((f"round_{n}/eval", lambda: self._eval_step(n, detector=False)))
         return out
 
+    def collective(self, step: str) -> bool:
+        """Whether ``step`` runs a Trainer stage in every process (fit, predict, the detector
+        half of eval) rather than on rank 0 alone."""
+        what = step.split("/")[1]
+        return what in ("fit", "predict") or (what == "eval"
+                                               and _round_of(step) <= self.settings.rounds)
+
+    def _process_rank(self) -> ProcessRank:
+        trainer = self.fit_config.get("trainer") or {}
+        if obviously_single(trainer, os.environ):
+            return ProcessRank()
+        # Lightning knows the rank (launcher variables, SLURM, torchrun) once a Trainer exists.
+        return trainer_rank(_instantiate_cli(self._round_config(0, "fit")).trainer)
+
+    def as_callback(self, epochs_per_round: int) -> Any:
+        """This loop's steps as a Lightning callback for one ``trainer.fit``
+        (:class:`~oyster.selftrain.callback.SelfTrainingCallback`)."""
+        from oyster.selftrain.callback import SelfTrainingCallback
+
+        return SelfTrainingCallback(self, epochs_per_round)
+
     def _checkpoint(self, label: str) -> None:
+        if not self.rank.is_zero:
+            return
         if self.hook is not None:
             self.hook(label)
         if os.environ.get(KILL_ENV) == label:
@@ -233,10 +269,17 @@ class SelfTrainingLoop:
 
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) every step, then write the report; returns the report's rows
-        (:func:`oyster.selftrain.report.run_rows`)."""
+        (:func:`oyster.selftrain.report.run_rows`; on ranks > 0 of a DDP run, ``[]``)."""
+        self.rank = self._process_rank()
+        steps = self.steps()
+        if self.rank.is_zero:
+            return self._lead(steps)
+        return self._follow(steps)
+
+    def _lead(self, steps: list[tuple[str, Callable[[], None]]]) -> list[dict[str, Any]]:
+        """Rank 0 (or the only process): every step, the bookkeeping and the report."""
         import yaml
 
-        steps = self.steps()
         config_yaml = yaml.safe_dump(self.config, sort_keys=False)
         rd = self.run_dir
         if rd.exists:
@@ -255,20 +298,42 @@ class SelfTrainingLoop:
                 raise DataError(f"run directory {str(rd.root)!r} exists, is not empty and has no "
                                 "state.json: not a self-training run; choose another --run_dir")
             rd.initialise(self.config, config_yaml)
+        clear_failure(rd.root)
+        for k in rd.round_indices():  # leftovers of an interrupted attempt
+            rd.clean_unfinished(k)
         for name, func in steps:
             if rd.done(name):
                 continue
             k = _round_of(name)
-            rd.clean_unfinished(k)
             print(f"oyster selftrain: {name}")
             start = time.perf_counter()
-            func()
-            rd.mark_done(name, seconds=time.perf_counter() - start)
+            try:
+                func()
+            except BaseException as exc:
+                if self.rank.world_size > 1:
+                    write_failure(rd.root, name, exc)  # the other ranks stop waiting
+                raise
+            # Cleaned before the step is recorded: once it is, the other ranks go on to the next
+            # step and may write into this round's staging folders.
             rd.clean_unfinished(k)
+            rd.mark_done(name, seconds=time.perf_counter() - start,
+                         processes=self.rank.world_size if self.collective(name) else None)
             self._checkpoint(name)
         from oyster.selftrain.report import write_run_report
 
         return write_run_report(rd.root, self.settings)
+
+    def _follow(self, steps: list[tuple[str, Callable[[], None]]]) -> list[dict[str, Any]]:
+        """A rank > 0: take part in the collective steps, wait for rank 0 after every step."""
+        follower = StepFollower(self.run_dir)
+        follower.wait_started()
+        for name, func in steps:
+            if follower.done(name):
+                continue
+            if self.collective(name):
+                func()
+            follower.wait_done(name)
+        return []
 
     # -- data access -----------------------------------------------------------------------
     @property
@@ -394,9 +459,10 @@ class SelfTrainingLoop:
         final = rd.checkpoint(k)
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = final.with_name(f".{final.name}.tmp")
-        trainer.save_checkpoint(tmp)
-        os.replace(tmp, final)
-        remove(partial.parent)
+        trainer.save_checkpoint(tmp)  # under DDP: rank 0 writes, every rank waits for it
+        if trainer.is_global_zero:
+            os.replace(tmp, final)
+            remove(partial.parent)
 
     def _predict(self, k: int, step: str, split: str, out: Path, threshold: float,
                  label_round: int) -> None:
@@ -412,9 +478,15 @@ class SelfTrainingLoop:
         cli = _instantiate_cli(cfg)
         state = torch.load(self.run_dir.checkpoint(k), map_location="cpu", weights_only=True)
         cli.model.load_state_dict(state["state_dict"])
+        # Under DDP each rank writes the files of its own logs; the writer's teardown waits
+        # until every rank's files exist.
         cli.trainer.predict(cli.model, datamodule=cli.datamodule, return_predictions=False)
-        # Logs whose frames all lack detections are still written by the writer; make sure every
-        # log of the split has a file (a missing file would read as "no labels").
+        if self.rank.is_zero:
+            self.complete_store(out, split, label_round)
+
+    def complete_store(self, out: Path, split: str, label_round: int) -> None:
+        """Give every log of ``split`` a file in the store at ``out`` (empty frames for a log
+        the predictor wrote nothing for: a missing file would read as "no labels")."""
         from oyster.labelstore import LabelStore
 
         store = LabelStore(out)
@@ -427,9 +499,11 @@ class SelfTrainingLoop:
 
     def _predict_step(self, k: int) -> None:
         rd = self.run_dir
-        with rd.staged(k, rd.labels(k + 1)) as tmp:
-            self._predict(k, "predict", self.train_split, tmp, self.settings.score_threshold,
-                          k + 1)
+        final = rd.labels(k + 1)
+        tmp = rd.shared_stage(k, final)
+        self._predict(k, "predict", self.train_split, tmp, self.settings.score_threshold, k + 1)
+        if self.rank.is_zero:
+            rd.commit(tmp, final)
 
     def _eval_step(self, k: int, detector: bool = True) -> None:
         from oyster.selftrain.evaluate import evaluate_store
@@ -439,10 +513,16 @@ class SelfTrainingLoop:
         metrics: dict[str, Any] = {"round": k}
         val_logs = self.split_logs(self.val_split)
         train_logs = self.split_logs(self.train_split)
+        if detector and val_logs:  # collective: every rank predicts its share
+            final = rd.round_dir(k) / "val_detections"
+            tmp = rd.shared_stage(k, final)
+            self._predict(k, "eval", self.val_split, tmp, 0.0, k)
+            if self.rank.is_zero:
+                rd.commit(tmp, final)
+        if not self.rank.is_zero:
+            return  # the metrics and pictures are rank 0's
         has_val_gt = self.gt.has_gt(val_logs)
         if detector and val_logs:
-            with rd.staged(k, rd.round_dir(k) / "val_detections") as tmp:
-                self._predict(k, "eval", self.val_split, tmp, 0.0, k)
             if has_val_gt:
                 metrics["detector_val"] = evaluate_store(
                     str(rd.round_dir(k) / "val_detections"), val_logs, self.gt, self.grid_region)
@@ -585,7 +665,9 @@ class EpochCheckpoint(Callback):
     def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.tmp")
-        trainer.save_checkpoint(tmp)
+        trainer.save_checkpoint(tmp)  # under DDP: rank 0 writes, every rank waits for it
+        if not trainer.is_global_zero:
+            return
         os.replace(tmp, self.path)
         if self.on_saved is not None:
             self.on_saved(int(trainer.current_epoch))

@@ -183,16 +183,25 @@ class RunDir:
     def done(self, step: str) -> bool:
         return step in self.load()["completed"]
 
-    def mark_done(self, step: str, seconds: float | None = None) -> None:
-        """Record ``step`` as complete (and how long its last, completing attempt took)."""
+    def mark_done(self, step: str, seconds: float | None = None,
+                  processes: int | None = None) -> None:
+        """Record ``step`` as complete (and how long its last, completing attempt took, and in
+        how many processes it ran when that was more than one)."""
         state = self.load()
         if step not in state["completed"]:
             state["completed"].append(step)
             if seconds is not None:
                 state.setdefault("seconds", {})[step] = round(float(seconds), 2)
+            if processes is not None and processes > 1:
+                state.setdefault("processes", {})[step] = int(processes)
             self.save()
 
-    def completed(self) -> list[str]:
+    def completed(self, fresh: bool = False) -> list[str]:
+        """The completed steps; ``fresh`` re-reads ``state.json`` (another process writes it)."""
+        if fresh:
+            self._state = None
+            if not self.state_path.is_file():
+                return []
         return list(self.load()["completed"])
 
     # step outputs
@@ -211,6 +220,19 @@ class RunDir:
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+        self.commit(tmp, final)
+
+    def shared_stage(self, k: int, final: Path) -> Path:
+        """The staging folder of ``final`` for a step that several processes write together
+        (each rank its own files): one fixed path, so that every rank finds it. Rank 0 moves it
+        into place with :meth:`commit` once every rank has written."""
+        tmp = self.tmp_root(k) / f"{final.name}.shared"
+        tmp.mkdir(parents=True, exist_ok=True)
+        return tmp
+
+    @staticmethod
+    def commit(tmp: Path, final: Path) -> None:
+        """Move a finished staging folder to ``final`` (replacing a leftover ``final``)."""
         final.parent.mkdir(parents=True, exist_ok=True)
         remove(final)
         os.replace(tmp, final)
@@ -218,3 +240,12 @@ class RunDir:
     def clean_unfinished(self, k: int) -> None:
         """Remove a round's leftovers of interrupted steps (temporary folders)."""
         remove(self.tmp_root(k))
+
+    def round_indices(self) -> list[int]:
+        """The ``k`` of every ``round_k`` folder present."""
+        out = []
+        for p in self.root.glob("round_*"):
+            suffix = p.name.removeprefix("round_")
+            if p.is_dir() and suffix.isdigit():
+                out.append(int(suffix))
+        return sorted(out)
