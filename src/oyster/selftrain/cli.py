@@ -59,6 +59,10 @@ def parser() -> argparse.ArgumentParser:
         prog="oyster selftrain",
         description="Self-train the detector from seed labels, round by round (resumable: run "
                     "the same command again to continue a killed run).",
+        epilog="Fit-config values are also accepted as oyster fit spells them, e.g. "
+               "--trainer.strategy ddp --trainer.devices 2 (the same as --override "
+               "trainer.devices=2): under DDP every process runs the driver and the Trainer "
+               "stages are shared (docs/scaling.md).",
     )
     p.add_argument("--config", default=None,
                    help="fit config (YAML) with an optional selftrain: section; default "
@@ -143,7 +147,7 @@ def settings_overrides(args: argparse.Namespace) -> dict[str, Any]:
 FIT_SECTIONS = ("trainer", "model", "data", "prediction", "seed_everything")
 
 
-def fit_style_overrides(tokens: Sequence[str], prog: str = "oyster selftrain") -> list[str]:
+def fit_style_overrides(tokens: Sequence[str]) -> list[str]:
     """``["--trainer.strategy", "ddp", "--trainer.devices=2"]`` → ``["trainer.strategy=ddp",
     "trainer.devices=2"]`` (``--override`` items); anything else is an error naming it."""
     out: list[str] = []
@@ -153,11 +157,11 @@ def fit_style_overrides(tokens: Sequence[str], prog: str = "oyster selftrain") -
         tok = items[i]
         key, sep, value = tok[2:].partition("=") if tok.startswith("--") else ("", "", "")
         if not key or key.split(".")[0] not in FIT_SECTIONS:
-            raise ConfigError(f"{prog}: unrecognised argument {tok!r} (fit-config values are "
+            raise ConfigError(f"unrecognised argument {tok!r} (fit-config values are "
                               f"--{{{','.join(FIT_SECTIONS)}}}.KEY VALUE, or --override KEY=VALUE)")
         if not sep:
             if i + 1 >= len(items) or items[i + 1].startswith("--"):
-                raise ConfigError(f"{prog}: {tok} needs a value")
+                raise ConfigError(f"{tok} needs a value")
             value = items[i + 1]
             i += 1
         out.append(f"{key}={value}")
