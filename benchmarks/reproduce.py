@@ -232,6 +232,17 @@ def hardware() -> str:
             f"{torch.__version__}, lightning {lightning.__version__}")
 
 
+def step_minutes(suite_dir: Path) -> dict[str, float]:
+    """Minutes of compute behind each run of a suite: the sum of its steps' seconds in
+    ``state.json`` (also for a run made by an earlier command, which the wall time of this
+    invocation does not include)."""
+    out = {}
+    for state in sorted(suite_dir.glob("*/state.json")):
+        seconds = json.loads(state.read_text()).get("seconds", {})
+        out[state.parent.name] = sum(seconds.values()) / 60
+    return out
+
+
 def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, Any]],
                  argv: Sequence[str]) -> Path:
     from oyster.selftrain.state import atomic_write_text
@@ -265,9 +276,16 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
         "OYSTER paper for PandaSet. Ours are on a simulated Pandar64 world: compare the shape "
         "(which method beats which, how rounds help), not the values.",
         "",
-        f"Hardware: {hardware()}. Wall time: {walls} (total {total / 60:.1f} min).",
+        f"Hardware: {hardware()}. Wall time of the invocations: {walls} (total "
+        f"{total / 60:.1f} min).",
         "",
     ]
+    for suite in results:
+        per_run = step_minutes(out / suite)
+        if per_run:
+            lines += [f"Compute per run ({suite}, the steps' seconds in each `state.json`): "
+                      + ", ".join(f"`{name}` {m:.1f} min" for name, m in per_run.items()) + ".",
+                      ""]
     if args.quick:
         lines += [
             "> **Reading a `--quick` page.** Each detector sees 36 frames for 2 epochs: it learns "
