@@ -282,3 +282,21 @@ def test_sync_batchnorm_on_cpu_is_refused_with_a_message_naming_the_option():
     TorchSyncBatchNorm().apply(module)
     with pytest.raises(ConfigError, match="--trainer.sync_batchnorm false"):
         module.on_fit_start()
+
+
+def test_ddp_experiments_rank_zero_writes_the_comparison(tmp_path):
+    cfg = yaml.safe_load(SMOKE.read_text())
+    args = cfg["data"]["init_args"]
+    args["source"]["options"]["num_logs"] = 3
+    args["splits"] = {"train": ["synth-000", "synth-001"], "val": ["synth-002"]}
+    config = tmp_path / "ddp.yaml"
+    config.write_text(yaml.safe_dump(cfg))
+    out = oyster("experiments", "--suite", "baselines", "--config", str(config), "--out",
+                 str(tmp_path / "exp"), "--only", "DBSCAN + init-train", "--override",
+                 "trainer.strategy=ddp", "--override", "trainer.devices=2", "--override",
+                 "trainer.accelerator=cpu", cwd=tmp_path)
+    assert out.count("oyster experiments: run dbscan_st") == 1  # rank 0 speaks
+    assert out.count("rows -> ") == 1
+    state = json.loads((tmp_path / "exp" / "dbscan_st" / "state.json").read_text())
+    assert state["processes"] == {"round_0/fit": 2, "round_0/predict": 2, "round_0/eval": 2}
+    assert "| DBSCAN + init-train |" in (tmp_path / "exp" / "comparison.md").read_text()

@@ -80,10 +80,10 @@ def run_suite(
         cfg = copy.deepcopy(dict(config))
         cfg["selftrain"] = {**base, **run.settings}
         loop = SelfTrainingLoop(cfg, out / run.name, force_new_round=force_new_round)
+        lead = loop.process_rank().is_zero
         if lead:
             print(f"oyster experiments: run {run.name} ({run.settings or 'base settings'})")
         loop.run()
-        lead = loop.rank.is_zero
     if not lead:  # a rank > 0 of a DDP run: rank 0 writes the table
         return []
     return write_comparison(out, suite, rows, runs)

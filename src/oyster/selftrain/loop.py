@@ -222,6 +222,7 @@ class SelfTrainingLoop:
             raise ConfigError("selftrain needs data.init_args.train_split (the logs to label)")
         self._splits = splits
         self.rank = ProcessRank()  # this process's rank, known once run() starts
+        self._rank: ProcessRank | None = None
 
     # -- bookkeeping -----------------------------------------------------------------------
     def steps(self) -> list[tuple[str, Callable[[], None]]]:
@@ -245,12 +246,17 @@ class SelfTrainingLoop:
         return what in ("fit", "predict") or (what == "eval"
                                                and _round_of(step) <= self.settings.rounds)
 
-    def _process_rank(self) -> ProcessRank:
-        trainer = self.fit_config.get("trainer") or {}
-        if obviously_single(trainer, os.environ):
-            return ProcessRank()
-        # Lightning knows the rank (launcher variables, SLURM, torchrun) once a Trainer exists.
-        return trainer_rank(_instantiate_cli(self._round_config(0, "fit")).trainer)
+    def process_rank(self) -> ProcessRank:
+        """This process's rank and the number of processes (determined once)."""
+        if self._rank is None:
+            trainer = self.fit_config.get("trainer") or {}
+            if obviously_single(trainer, os.environ):
+                self._rank = ProcessRank()
+            else:
+                # Lightning knows the rank (launcher variables, SLURM, torchrun) once a Trainer
+                # exists, before it launches anything.
+                self._rank = trainer_rank(_instantiate_cli(self._round_config(0, "fit")).trainer)
+        return self._rank
 
     def as_callback(self, epochs_per_round: int) -> Any:
         """This loop's steps as a Lightning callback for one ``trainer.fit``
@@ -270,7 +276,7 @@ class SelfTrainingLoop:
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) every step, then write the report; returns the report's rows
         (:func:`oyster.selftrain.report.run_rows`; on ranks > 0 of a DDP run, ``[]``)."""
-        self.rank = self._process_rank()
+        self.rank = self.process_rank()
         steps = self.steps()
         if self.rank.is_zero:
             return self._lead(steps)
