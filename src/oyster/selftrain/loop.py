@@ -221,8 +221,7 @@ class SelfTrainingLoop:
         if self.train_split is None:
             raise ConfigError("selftrain needs data.init_args.train_split (the logs to label)")
         self._splits = splits
-        self.rank = ProcessRank()  # this process's rank, known once run() starts
-        self._rank: ProcessRank | None = None
+        self._rank: ProcessRank | None = None  # determined by process_rank()
 
     # -- bookkeeping -----------------------------------------------------------------------
     def steps(self) -> list[tuple[str, Callable[[], None]]]:
@@ -245,6 +244,12 @@ class SelfTrainingLoop:
         what = step.split("/")[1]
         return what in ("fit", "predict") or (what == "eval"
                                                and _round_of(step) <= self.settings.rounds)
+
+    @property
+    def rank(self) -> ProcessRank:
+        """This process's rank once :meth:`run` (or :meth:`process_rank`) has determined it;
+        rank 0 of 1 before."""
+        return self._rank if self._rank is not None else ProcessRank()
 
     def process_rank(self) -> ProcessRank:
         """This process's rank and the number of processes (determined once)."""
@@ -276,9 +281,8 @@ class SelfTrainingLoop:
     def run(self) -> list[dict[str, Any]]:
         """Run (or resume) every step, then write the report; returns the report's rows
         (:func:`oyster.selftrain.report.run_rows`; on ranks > 0 of a DDP run, ``[]``)."""
-        self.rank = self.process_rank()
         steps = self.steps()
-        if self.rank.is_zero:
+        if self.process_rank().is_zero:
             return self._lead(steps)
         return self._follow(steps)
 
