@@ -107,6 +107,25 @@ def test_state_refuses_a_changed_config_and_force_records_it(tmp_path):
     assert (tmp_path / "run" / "config.yaml").read_text() == "q: 4\n"
 
 
+def test_state_accepts_a_change_of_loading_settings_only(tmp_path):
+    rd = RunDir(tmp_path / "run")
+    cfg = {"data": {"init_args": {"num_workers": 2, "batch_size": 8}},
+           "trainer": {"max_epochs": 10}}
+    rd.initialise(cfg, "")
+    moved = {"data": {"init_args": {"num_workers": 16, "batch_size": 8}},
+             "trainer": {"max_epochs": 10, "enable_progress_bar": False}}
+    assert rd.check_config(moved, "moved\n", force=False, first_incomplete="round_0/fit") == []
+    state = json.loads((tmp_path / "run" / "state.json").read_text())
+    assert state["config"] == moved and state["history"][-1]["neutral"] is True
+    assert state["history"][-1]["changed"] == ["data.init_args.num_workers",
+                                               "trainer.enable_progress_bar"]
+    # a change that can alter the numbers is still refused, and named alone
+    bigger = {"data": {"init_args": {"num_workers": 4, "batch_size": 16}},
+              "trainer": {"max_epochs": 10}}
+    with pytest.raises(ConfigError, match=r"changed key\(s\): data\.init_args\.batch_size\. "):
+        rd.check_config(bigger, "", force=False, first_incomplete="round_0/fit")
+
+
 def test_staged_outputs_appear_only_when_complete(tmp_path):
     rd = RunDir(tmp_path)
     final = rd.labels(0)

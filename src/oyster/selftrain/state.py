@@ -77,6 +77,21 @@ def changed_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
                   if k not in a or k not in b or canonical_json(a[k]) != canonical_json(b[k]))
 
 
+# Config keys that cannot change a run's numbers: how frames are loaded and cached, how progress
+# is shown. A resume that changes only these is accepted without --force-new-round (moving a run
+# to a machine with another core count should not need it). Data augmentation is seeded per
+# (seed, epoch, log, frame), so the number of loader workers does not change a batch, and the
+# frame cache stores the simulated arrays unchanged.
+NEUTRAL_KEYS = (
+    "data.init_args.num_workers",
+    "data.init_args.source.options.cache_dir",
+    "data.init_args.source.root",
+    "trainer.enable_progress_bar",
+    "trainer.enable_model_summary",
+    "trainer.log_every_n_steps",
+)
+
+
 # -- the run directory ------------------------------------------------------------------------
 class RunDir:
     """Paths, the step bookkeeping and the atomic step outputs of one run directory."""
@@ -156,14 +171,16 @@ class RunDir:
 
         With ``force`` the new config is recorded (``history`` keeps the old fingerprint and the
         changed keys) and applies from the first incomplete step on. Returns the changed keys.
+        A change of :data:`NEUTRAL_KEYS` only is recorded the same way without ``force`` and
+        returns ``[]``.
         """
         state = self.load()
-        old = state.get("config", {})
         if fingerprint(config) == state.get("config_sha256"):
             return []
-        changed = changed_keys(old, config)
-        if not force:
-            shown = ", ".join(changed[:20]) + (" …" if len(changed) > 20 else "")
+        changed = changed_keys(state.get("config", {}), config)
+        material = [k for k in changed if k not in NEUTRAL_KEYS]
+        if material and not force:
+            shown = ", ".join(material[:20]) + (" …" if len(material) > 20 else "")
             raise ConfigError(
                 f"run directory {str(self.root)!r} was started with another config; changed "
                 f"key(s): {shown}. Use the original config to resume, another --run_dir for a new "
@@ -171,14 +188,16 @@ class RunDir:
                 "first incomplete step"
                 + (f" ({first_incomplete})" if first_incomplete else "")
             )
-        state["history"].append({"config_sha256": state["config_sha256"], "changed": changed,
-                                 "from_step": first_incomplete,
-                                 "completed_before": list(state["completed"])})
+        entry = {"config_sha256": state["config_sha256"], "changed": material or changed,
+                 "from_step": first_incomplete, "completed_before": list(state["completed"])}
+        if not material:
+            entry["neutral"] = True  # loading / display settings only
+        state["history"].append(entry)
         state["config_sha256"] = fingerprint(config)
         state["config"] = dict(config)
         atomic_write_text(self.root / "config.yaml", config_yaml)
         self.save()
-        return changed
+        return material
 
     def done(self, step: str) -> bool:
         return step in self.load()["completed"]
