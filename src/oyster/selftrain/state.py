@@ -85,7 +85,6 @@ def changed_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 NEUTRAL_KEYS = (
     "data.init_args.num_workers",
     "data.init_args.source.options.cache_dir",
-    "data.init_args.source.root",
     "trainer.enable_progress_bar",
     "trainer.enable_model_summary",
     "trainer.log_every_n_steps",
