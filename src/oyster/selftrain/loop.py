@@ -592,6 +592,11 @@ def label_log(labeler: Any, source: Any, log_id: str) -> list[Boxes]:
     from tqdm import tqdm
 
     if hasattr(labeler, "label_log"):
+        import inspect
+
+        # A whole-log labeler shows its own progress bar when it can (pp_score: ~1 s a frame).
+        if "progress" in inspect.signature(labeler.label_log).parameters:
+            return list(labeler.label_log(source, log_id, progress=True))
         return list(labeler.label_log(source, log_id))
     n = source.num_frames(log_id)
     return [labeler(source.frame(log_id, i))
@@ -627,8 +632,11 @@ def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list
                 del cache[old]
         return cache[i]
 
+    from tqdm import tqdm
+
     out = []
-    for i, b in zip(frames.tolist(), boxes, strict=True):
+    for i, b in tqdm(list(zip(frames.tolist(), boxes, strict=True)),
+                     desc=f"persistence filter {log_id}", unit="frame", leave=False):
         if not len(b):
             out.append(b)
             continue
