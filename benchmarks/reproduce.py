@@ -286,6 +286,9 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
             lines += [f"Compute per run ({suite}, the steps' seconds in each `state.json`): "
                       + ", ".join(f"`{name}` {m:.1f} min" for name, m in per_run.items()) + ".",
                       ""]
+    if not args.quick:
+        lines += ["What these numbers show and where they differ from the paper (one seed): "
+                  "[selftrain.md](selftrain.md#measured-on-the-synthetic-default-cpu).", ""]
     if args.quick:
         lines += [
             "> **Reading a `--quick` page.** Each detector sees 36 frames for 2 epochs: it learns "
