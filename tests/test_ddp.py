@@ -234,17 +234,24 @@ def test_sync_batchnorm_converts_every_batchnorm():
     assert sum(isinstance(m, torch.nn.SyncBatchNorm) for m in synced.modules()) == n_bn
 
 
-def test_ddp_selftrain_rank_zero_writes_the_run_every_rank_trains_and_predicts(tmp_path):
-    # Two logs to train on (one per rank when predicting) and one to validate on (rank 1 gets no
-    # frames there). Rank 1 is started by Lightning at rank 0's first fit and re-runs the
-    # driver: it skips the finished seed/refine steps, joins every fit/predict/eval, and waits
-    # for rank 0 to record each step.
+def two_train_logs_config(tmp_path: Path) -> Path:
+    """The smoke config with two training logs (one per rank when predicting) and one
+    validation log (rank 1 gets no frames there)."""
     cfg = yaml.safe_load(SMOKE.read_text())
     args = cfg["data"]["init_args"]
     args["source"]["options"]["num_logs"] = 3
     args["splits"] = {"train": ["synth-000", "synth-001"], "val": ["synth-002"]}
     config = tmp_path / "ddp.yaml"
     config.write_text(yaml.safe_dump(cfg))
+    return config
+
+
+def test_ddp_selftrain_rank_zero_writes_the_run_every_rank_trains_and_predicts(tmp_path):
+    # Two logs to train on (one per rank when predicting) and one to validate on (rank 1 gets no
+    # frames there). Rank 1 is started by Lightning at rank 0's first fit and re-runs the
+    # driver: it skips the finished seed/refine steps, joins every fit/predict/eval, and waits
+    # for rank 0 to record each step.
+    config = two_train_logs_config(tmp_path)
     run = tmp_path / "run"
     out = oyster("selftrain", "--config", str(config), "--rounds", "1", "--run_dir", str(run),
                  "--set", "score_threshold=0", *DDP, cwd=tmp_path)
@@ -285,12 +292,7 @@ def test_sync_batchnorm_on_cpu_is_refused_with_a_message_naming_the_option():
 
 
 def test_ddp_experiments_rank_zero_writes_the_comparison(tmp_path):
-    cfg = yaml.safe_load(SMOKE.read_text())
-    args = cfg["data"]["init_args"]
-    args["source"]["options"]["num_logs"] = 3
-    args["splits"] = {"train": ["synth-000", "synth-001"], "val": ["synth-002"]}
-    config = tmp_path / "ddp.yaml"
-    config.write_text(yaml.safe_dump(cfg))
+    config = two_train_logs_config(tmp_path)
     out = oyster("experiments", "--suite", "baselines", "--config", str(config), "--out",
                  str(tmp_path / "exp"), "--only", "DBSCAN + init-train", "--override",
                  "trainer.strategy=ddp", "--override", "trainer.devices=2", "--override",
