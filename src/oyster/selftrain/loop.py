@@ -474,10 +474,15 @@ class SelfTrainingLoop:
             os.replace(tmp, final)
             remove(partial.parent)
 
-    def _predict(self, k: int, step: str, split: str, out: Path, threshold: float,
+    def _predict(self, k: int, step: str, split: str, final: Path, threshold: float,
                  label_round: int) -> None:
+        """Detect on ``split`` with round ``k``'s detector → the label store ``final``.
+
+        Collective: under DDP every rank writes the files of its own logs into one staging
+        folder, and rank 0 moves it into place once all have written."""
         import torch
 
+        out = self.run_dir.shared_stage(k, final)
         cfg = self._round_config(k, step)
         _set(cfg, "data.init_args.labels", None)
         _set(cfg, "data.init_args.predict_split", split)
@@ -493,6 +498,7 @@ class SelfTrainingLoop:
         cli.trainer.predict(cli.model, datamodule=cli.datamodule, return_predictions=False)
         if self.rank.is_zero:
             self.complete_store(out, split, label_round)
+            self.run_dir.commit(out, final)
 
     def complete_store(self, out: Path, split: str, label_round: int) -> None:
         """Give every log of ``split`` a file in the store at ``out`` (empty frames for a log
@@ -508,12 +514,8 @@ class SelfTrainingLoop:
                             source="detector")
 
     def _predict_step(self, k: int) -> None:
-        rd = self.run_dir
-        final = rd.labels(k + 1)
-        tmp = rd.shared_stage(k, final)
-        self._predict(k, "predict", self.train_split, tmp, self.settings.score_threshold, k + 1)
-        if self.rank.is_zero:
-            rd.commit(tmp, final)
+        self._predict(k, "predict", self.train_split, self.run_dir.labels(k + 1),
+                      self.settings.score_threshold, k + 1)
 
     def _eval_step(self, k: int, detector: bool = True) -> None:
         from oyster.selftrain.evaluate import evaluate_store
@@ -524,11 +526,7 @@ class SelfTrainingLoop:
         val_logs = self.split_logs(self.val_split)
         train_logs = self.split_logs(self.train_split)
         if detector and val_logs:  # collective: every rank predicts its share
-            final = rd.round_dir(k) / "val_detections"
-            tmp = rd.shared_stage(k, final)
-            self._predict(k, "eval", self.val_split, tmp, 0.0, k)
-            if self.rank.is_zero:
-                rd.commit(tmp, final)
+            self._predict(k, "eval", self.val_split, rd.round_dir(k) / "val_detections", 0.0, k)
         if not self.rank.is_zero:
             return  # the metrics and pictures are rank 0's
         has_val_gt = self.gt.has_gt(val_logs)
