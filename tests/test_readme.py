@@ -25,3 +25,5 @@ def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     assert pytest_part in ci, f"{pytest_part!r} is not what .ci/run runs"
     assert "torch==2.13.0" in ci and "-e '.[dev]'" in ci
+    # ... in a virtual environment of its own, as a user's fresh machine would be.
+    assert "python3 -m venv" in ci
