@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oyster.errors import DataError
+# The plane maths lives in geometry; re-exported here, where the labeler recipe uses it.
+from oyster.geometry.plane import fit_plane_ransac, plane_height
 from oyster.labelers.cluster import Neighbourhood, neighbourhood
 
 
@@ -49,69 +51,6 @@ class GroundFit:
     def height(self, xy: np.ndarray) -> np.ndarray:
         """Plane height ``(M,) float64`` at ``(M, >=2)`` positions."""
         return plane_height(self.plane, xy)
-
-
-def plane_height(plane: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """``z = a x + b y + c`` at ``(M, >=2)`` positions: ``(M,) float64``."""
-    xy = np.asarray(xy, dtype=np.float64)
-    return xy[:, 0] * plane[0] + xy[:, 1] * plane[1] + plane[2]
-
-
-def _lstsq_plane(pts: np.ndarray) -> np.ndarray:
-    a = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
-    return np.linalg.lstsq(a, pts[:, 2], rcond=None)[0]
-
-
-def fit_plane_ransac(
-    points: np.ndarray,
-    trials: int = 200,
-    threshold: float = 0.1,
-    score_points: int = 2000,
-    rng: np.random.Generator | int | None = 0,
-) -> np.ndarray:
-    """RANSAC plane ``z = a x + b y + c`` through ``(M, 3)`` points: ``(3,) float64 (a, b, c)``.
-
-    Each hypothesis is the plane through 3 random points (vertical or degenerate triples are
-    skipped); hypotheses are scored on a random subset of ``score_points`` points (all if fewer) by
-    their number of inliers (vertical residual ``<= threshold``; ties: smaller residual sum); the
-    winner is refitted by least squares on its inliers among all points, twice.
-
-    Args:
-        points: ``(M, 3)`` metres, M >= 3.
-        trials: number of hypotheses.
-        threshold: inlier band, metres of vertical residual.
-        score_points: size of the scoring subset.
-        rng: seed or ``numpy.random.Generator``.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3:
-        raise DataError(f"fit_plane_ransac needs (M >= 3, 3) points, got shape {pts.shape}")
-    rng = np.random.default_rng(rng)
-    m = len(pts)
-    tri = pts[rng.integers(0, m, size=(int(trials), 3))]  # (T, 3, 3)
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(normal, axis=1)
-    ok = np.abs(normal[:, 2]) > 1e-3 * np.maximum(norm, 1e-12)  # not vertical, not degenerate
-    if not ok.any():
-        return _lstsq_plane(pts)
-    normal, tri = normal[ok], tri[ok]
-    a = -normal[:, 0] / normal[:, 2]
-    b = -normal[:, 1] / normal[:, 2]
-    c = tri[:, 0, 2] - a * tri[:, 0, 0] - b * tri[:, 0, 1]
-    planes = np.column_stack([a, b, c])
-    sub = pts if m <= score_points else pts[rng.choice(m, int(score_points), replace=False)]
-    resid = np.abs(sub[:, 2][None] - (planes[:, :1] * sub[:, 0] + planes[:, 1:2] * sub[:, 1]
-                                      + planes[:, 2:3]))
-    inl = resid <= threshold
-    n_in = inl.sum(axis=1)
-    score = np.where(inl, resid, 0.0).sum(axis=1)
-    plane = planes[np.lexsort((score, -n_in))[0]]
-    for _ in range(2):
-        inliers = np.abs(pts[:, 2] - plane_height(plane, pts)) <= threshold
-        if inliers.sum() < 3:
-            break
-        plane = _lstsq_plane(pts[inliers])
-    return plane
 
 
 def fit_ground(
