@@ -19,6 +19,7 @@ from typing import Any
 
 from oyster.data.sources.base import Source, SourceSpec, build_source
 from oyster.errors import ConfigError
+from oyster.groundtruth import EvaluatedGroundTruth
 
 
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
@@ -70,6 +71,15 @@ def source_spec(cfg: Mapping[str, Any] | str | os.PathLike) -> SourceSpec:
         return SourceSpec.coerce(spec)
     except ConfigError as exc:
         raise ConfigError(f"config key 'data.init_args.source': {exc}") from exc
+
+
+def evaluated_gt(cfg: Mapping[str, Any] | str | os.PathLike) -> EvaluatedGroundTruth:
+    """The rule of which ground truth counts, at ``data.init_args.evaluated_gt`` (absent → the
+    paper's: vehicle, pedestrian and cyclist boxes holding at least one point)."""
+    try:
+        return EvaluatedGroundTruth.coerce(_data_args(cfg).get("evaluated_gt"))
+    except ConfigError as exc:
+        raise ConfigError(f"config key 'data.init_args.evaluated_gt': {exc}") from exc
 
 
 def splits(cfg: Mapping[str, Any] | str | os.PathLike,

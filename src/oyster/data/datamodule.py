@@ -29,6 +29,7 @@ from oyster.data.sources import Source, SourceSpec, build_source
 from oyster.data.sweeps import stack_sweeps, sweep_indices
 from oyster.data.voxelize import VoxelGrid, voxelize
 from oyster.errors import ConfigError, DataError
+from oyster.groundtruth import PAPER_GROUND_TRUTH, EvaluatedGroundTruth
 from oyster.structures import Boxes, Frame, Region
 
 # (log id, frame index)
@@ -72,7 +73,10 @@ class SweepDataset(Dataset):
         labels_required: raise ``DataError`` when a log is missing from the store (training); else
             such samples get empty targets and ``meta["has_labels"] = False``.
         ray_drop: augmentation settings, or None for none (evaluation, prediction).
-        with_gt: put the source's ground truth in the sample (validation only, never training).
+        with_gt: put the source's ground truth in the sample (validation only, never training),
+            with ``ignore`` set by ``evaluated_gt`` on the boxes that do not count.
+        evaluated_gt: which ground truth counts (default the paper's: vehicle, pedestrian and
+            cyclist boxes holding a point; :mod:`oyster.metrics.groundtruth`).
         seed: base seed of the augmentation.
         cache_frames: frames kept in a per-worker LRU cache (sequential access re-reads each frame
             for ``num_sweeps`` consecutive samples).
@@ -94,6 +98,7 @@ class SweepDataset(Dataset):
         seed: int = 0,
         cache_frames: int = 16,
         spec: SourceSpec | None = None,
+        evaluated_gt: EvaluatedGroundTruth = PAPER_GROUND_TRUTH,
     ) -> None:
         self.samples = [(str(log), int(i)) for log, i in samples]
         self.grid = grid
@@ -101,6 +106,7 @@ class SweepDataset(Dataset):
         self.labels_required = labels_required
         self.ray_drop = ray_drop if ray_drop is not None and ray_drop.enabled else None
         self.with_gt = with_gt
+        self.evaluated_gt = evaluated_gt
         self.seed = int(seed)
         self.cache_frames = int(cache_frames)
         self._spec = source if isinstance(source, SourceSpec) else spec
@@ -214,7 +220,7 @@ class SweepDataset(Dataset):
         ignore = targets.ignore if "ignore" in targets else np.zeros(len(targets), dtype=bool)
         gt = None
         if self.with_gt and current.gt is not None:
-            gt = current.gt.crop(region)
+            gt = self.evaluated_gt.targets(current).crop(region)
         return {
             "voxels": torch.from_numpy(voxels),
             "boxes": torch.from_numpy(np.ascontiguousarray(targets.bev, dtype=np.float32)),
@@ -312,6 +318,9 @@ class OysterDataModule(L.LightningDataModule):
             (10 on AV2); past sweeps are still the adjacent frames.
         shuffle: shuffle the training samples each epoch.
         seed: seed of the shuffling and the augmentation.
+        evaluated_gt: which ground truth the validation/test metrics count (``classes``,
+            ``min_points``); the rest is ignored. Default: the paper's rule, vehicle, pedestrian
+            and cyclist boxes with at least one point (``docs/metrics.md``).
 
     No file is read in ``__init__``: the source is built and the logs counted in :meth:`setup`.
     """
@@ -333,6 +342,7 @@ class OysterDataModule(L.LightningDataModule):
         frame_stride: int = 1,
         shuffle: bool = True,
         seed: int = 0,
+        evaluated_gt: EvaluatedGroundTruth = PAPER_GROUND_TRUTH,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -356,6 +366,7 @@ class OysterDataModule(L.LightningDataModule):
         self.frame_stride = int(frame_stride)
         self.shuffle = shuffle
         self.seed = int(seed)
+        self.evaluated_gt = EvaluatedGroundTruth.coerce(evaluated_gt)
         self._source: Source | None = None
         self.datasets: dict[str, SweepDataset] = {}
 
@@ -432,6 +443,7 @@ class OysterDataModule(L.LightningDataModule):
             self.source, self._samples(split, stride), self.grid,
             labels=self.labels if stage != "predict" else None, labels_required=False,
             ray_drop=None, with_gt=True, seed=self.seed, spec=spec,
+            evaluated_gt=self.evaluated_gt,
         )
 
     def set_training_labels(self, labels: str | os.PathLike[str],

@@ -3,7 +3,8 @@
 A label store with scores (detections) or without meaningful ones (DBSCAN boxes all score 1.0) is
 matched frame by frame against the source's ground truth with
 :class:`oyster.metrics.DetectionMetrics` (at most 100 boxes per frame, the paper's budget); boxes
-flagged ``ignore`` are left out. The result is a plain ``{key: float}`` dict (``ap@iou0.5``,
+flagged ``ignore`` are left out, and so is the ground truth that the evaluation rule ignores
+(``oyster.groundtruth``: the paper's classes, boxes with a point). The result is a plain ``{key: float}`` dict (``ap@iou0.5``,
 ``recall@dtc1/40-80m``, …; NaN where there is no ground truth), ready for JSON.
 """
 
@@ -14,15 +15,18 @@ from typing import Any
 
 import numpy as np
 
+from oyster.groundtruth import PAPER_GROUND_TRUTH, EvaluatedGroundTruth
 from oyster.structures import Boxes, Region
 
 
 class GroundTruthCache:
-    """Ground-truth boxes of a source's frames, loaded once per log (frames are simulated or read,
-    which costs far more than matching)."""
+    """Evaluation targets of a source's frames, loaded once per log (frames are simulated or read,
+    which costs far more than matching): the ground truth with ``ignore`` set by ``rule`` on the
+    boxes that do not count (:mod:`oyster.groundtruth`)."""
 
-    def __init__(self, source: Any) -> None:
+    def __init__(self, source: Any, rule: EvaluatedGroundTruth = PAPER_GROUND_TRUTH) -> None:
         self.source = source
+        self.rule = rule
         self._gt: dict[str, list[Boxes | None]] = {}
 
     def log(self, log_id: str) -> list[Boxes | None]:
@@ -31,7 +35,7 @@ class GroundTruthCache:
 
             n = self.source.num_frames(log_id)
             self._gt[log_id] = [
-                self.source.frame(log_id, i).gt
+                self.rule.targets(self.source.frame(log_id, i))
                 for i in tqdm(range(n), desc=f"ground truth {log_id}", unit="frame", leave=False)
             ]
         return self._gt[log_id]

@@ -114,9 +114,14 @@ def resolve_config(config: Mapping[str, Any]) -> tuple[dict[str, Any], SelfTrain
     """The fully resolved fit config (every default filled in) and the ``selftrain`` settings.
 
     ``config`` is a LightningCLI config mapping (``model``, ``data``, ``trainer``,
-    ``seed_everything``) with an optional top-level ``selftrain`` mapping.
+    ``seed_everything``) with an optional top-level ``selftrain`` mapping. The labeler's
+    parameters follow :func:`~oyster.selftrain.settings.labeler_params_for` (the preset of the
+    data source's name, e.g. AV2's ground percentile 30, under the section's
+    ``labeler_params``), as ``oyster label`` does.
     """
     import yaml
+
+    from oyster.selftrain.settings import labeler_params_for
 
     cfg = copy.deepcopy(dict(config))
     settings = coerce_settings(cfg.pop("selftrain", None))
@@ -129,6 +134,9 @@ def resolve_config(config: Mapping[str, Any]) -> tuple[dict[str, Any], SelfTrain
     if not isinstance(fit.get("seed_everything"), int) or isinstance(fit["seed_everything"], bool):
         # Reproducible resumption needs a fixed run seed.
         fit["seed_everything"] = 0
+    params = labeler_params_for({**fit, "selftrain": settings.to_dict()}, settings.labeler)
+    if params != settings.labeler_params:
+        settings = settings.replace(labeler_params=params)
     return fit, settings
 
 
@@ -204,6 +212,10 @@ class SelfTrainingLoop:
             section = dict(base.get("selftrain") or {})
             extra = (settings.to_dict() if isinstance(settings, SelfTrainSettings)
                      else dict(settings))
+            # labeler_params merge key by key: the command's (a preset, --set) over the config's
+            own, more = section.get("labeler_params"), extra.get("labeler_params")
+            if isinstance(own, Mapping) and isinstance(more, Mapping):
+                extra["labeler_params"] = {**own, **more}
             section.update(extra)
             base["selftrain"] = section
         self.fit_config, self.settings = resolve_config(base)
@@ -360,7 +372,10 @@ class SelfTrainingLoop:
         if self._gt is None:
             from oyster.selftrain.evaluate import GroundTruthCache
 
-            self._gt = GroundTruthCache(self.source)
+            from oyster.groundtruth import EvaluatedGroundTruth
+
+            rule = EvaluatedGroundTruth.coerce(_get(self.fit_config, "data.init_args.evaluated_gt"))
+            self._gt = GroundTruthCache(self.source, rule)
         return self._gt
 
     def split_logs(self, split: str | None) -> list[str]:
