@@ -322,3 +322,17 @@ def test_actors_never_overlap_except_pedestrians():
                 for j in tree.query(p):
                     if j > i and not (scene.kind[i] == ped and scene.kind[j] == ped):
                         assert p.intersection(polys[j]).area < 0.01, (log, t, i, j)
+
+
+def test_road_is_at_z0_in_the_ego_frame():
+    """The ego-frame convention every source is held to: a plane fitted through the returns
+    5-30 m away has its height at the origin within 0.05 m of 0 on the synthetic world."""
+    from oyster.data.sources import build_source
+    from oyster.geometry.plane import fit_road_plane
+
+    source = build_source({"name": "synthetic", "options": {"num_logs": 2, "frames_per_log": 3}})
+    for log in source.log_ids():
+        for i in range(source.num_frames(log)):
+            road = fit_road_plane(source.frame(log, i).points)
+            assert road is not None and abs(road.height) <= 0.05, (log, i, road)
+            assert road.tilt_deg <= 2.0
