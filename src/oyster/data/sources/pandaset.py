@@ -16,18 +16,32 @@ Plain ``.pkl`` files are accepted as well as ``.pkl.gz`` (mirrors differ).
 **Security**: these files are Python pickles. Unpickling runs code chosen by whoever wrote the
 file, so only read PandaSet files that come from a source you trust (the official download).
 
-Conversion to the ego frame of ``docs/conventions.md``: x = lidar y (forward), y = -lidar x (left),
-z = lidar z + sensor height, so the origin is on the ground below the sensor. The sensor height is
-the ``sensor_height`` option or, by default, estimated per sequence from the first frame (the
-median height of the lowest returns 5-30 m around the sensor). A cuboid's yaw is measured from
-world +y (the devkit's convention); its heading vector is turned into the ego frame. Beam ids are
-inferred from each point's elevation against the Pandar64 table. pandas is imported only here.
+Conversion to the ego frame of ``docs/conventions.md`` (x forward, y left, z up, origin on the
+road). PandaSet's lidar poses are not gravity-levelled (about 2° of roll on real sequences), so the
+ego frame is not the lidar frame: it keeps only the lidar's heading (its forward axis +y_lidar
+projected onto the world x-y plane is ego +x) and drops roll and pitch, with ego z = world z (up).
+Its origin is ``sensor_height`` metres below the sensor, at the sensor's world x-y::
+
+    world_from_ego = [R_z(heading) | sensor_position - (0, 0, sensor_height)]
+
+and every world point is mapped by ``ego_from_world``. The sensor height is the ``sensor_height``
+option or, by default, estimated once per sequence (so the frame does not jump from frame to
+frame): :func:`oyster.geometry.plane.fit_road_plane` fits the road (RANSAC on the lower half of the
+5-30 m ring, tilt <= 10°) on up to :data:`HEIGHT_FRAMES` evenly spaced frames, each expressed in the
+levelled frame centred at the sensor, and the height is minus the median of the fitted planes'
+heights at the origin. When no frame gives a fit, :data:`DEFAULT_SENSOR_HEIGHT` is used with a
+warning naming the sequence. A cuboid's yaw is measured from world +y (the devkit's convention);
+its heading vector is turned into the ego frame, and its centre is mapped with the same
+``ego_from_world``. Beam ids are inferred from each point's elevation in the lidar's own frame (the
+beams are fixed in the tilted sensor, not in the levelled frame) against the Pandar64 table.
+pandas is imported only here.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import numbers
 import warnings
 from pathlib import Path
 from typing import Any
@@ -43,7 +57,8 @@ from oyster.data.sources.base import (
 )
 from oyster.data.sources.sensor import infer_beam
 from oyster.errors import ConfigError, DataError
-from oyster.geometry.transforms import invert_rigid, se3_from_quaternion
+from oyster.geometry.plane import fit_road_plane
+from oyster.geometry.transforms import invert_rigid, se3_from_quaternion, transform_points
 from oyster.registry import SOURCES
 from oyster.structures import Boxes, Frame
 
@@ -85,8 +100,43 @@ CLASS_MAP: dict[str, str] = {
     "Rolling Containers": "other",
 }
 
-# ego_from_lidar without the height: x_ego = y_lidar, y_ego = -x_lidar.
-_AXES = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+#: Sensor height (m) used when a sequence's road cannot be fitted (the Pandar64 on PandaSet's car
+#: is about 1.8 m above the road; the synthetic sensor uses the same value).
+DEFAULT_SENSOR_HEIGHT = 1.8
+
+#: Number of evenly spaced frames of a sequence whose road planes estimate its sensor height.
+HEIGHT_FRAMES = 5
+
+
+def level_pose(world_from_lidar: np.ndarray, where: str = "pandaset source") -> np.ndarray:
+    """Gravity-levelled ``(..., 4, 4)`` poses at the sensor: heading kept, roll and pitch dropped.
+
+    The result's +x is the lidar's forward axis (+y_lidar) projected onto the world x-y plane, its
+    +z is world +z and its origin is the sensor's position (metres, world frame).
+
+    Args:
+        world_from_lidar: ``(..., 4, 4)`` float64 SE(3) lidar poses (lidar x right, y forward).
+        where: the file or log named in the error when a pose has no heading.
+
+    Raises:
+        DataError: a lidar's forward axis points straight up or down (no heading).
+    """
+    pose = np.asarray(world_from_lidar, dtype=np.float64)
+    forward = pose[..., :3, 1]
+    flat = np.hypot(forward[..., 0], forward[..., 1]).reshape(-1)
+    if np.any(flat < 1e-6):
+        raise DataError(f"{where}: the lidar pose (frame {int(np.flatnonzero(flat < 1e-6)[0])}) "
+                        "points its forward axis (+y) straight up or down; its heading is "
+                        "undefined")
+    heading = np.arctan2(forward[..., 1], forward[..., 0])
+    c, s = np.cos(heading), np.sin(heading)
+    out = np.zeros(pose.shape)
+    out[..., 0, 0], out[..., 0, 1] = c, -s
+    out[..., 1, 0], out[..., 1, 1] = s, c
+    out[..., 2, 2] = 1.0
+    out[..., 3, 3] = 1.0
+    out[..., :3, 3] = pose[..., :3, 3]
+    return out
 
 
 def _pandas() -> Any:
@@ -105,7 +155,8 @@ class PandaSetSource(Source):
     Args:
         root: the folder holding the sequence folders (``001``, ``002``, …).
         sequences: optional list of sequence ids to expose (default: all found).
-        sensor_height: metres from the ground to the Pandar64; ``None`` estimates it per sequence.
+        sensor_height: metres from the road to the Pandar64; ``None`` estimates it per sequence
+            (road-plane fit on a few frames, ``DEFAULT_SENSOR_HEIGHT`` when none fits).
         lidar_device: ``0`` the 360° Pandar64 (default), ``1`` the forward PandarGT.
     """
 
@@ -115,6 +166,11 @@ class PandaSetSource(Source):
                  sensor_height: float | None = None, lidar_device: int = 0) -> None:
         if root is None:
             raise ConfigError("pandaset source needs root: the folder holding the sequences")
+        if sensor_height is not None and (isinstance(sensor_height, bool)
+                                          or not isinstance(sensor_height, numbers.Real)
+                                          or not math.isfinite(sensor_height)):
+            raise ConfigError(f"pandaset source: sensor_height must be a finite number of metres "
+                              f"or null (estimate it), got {sensor_height!r}")
         if lidar_device not in (0, 1):
             raise ConfigError(f"pandaset source: lidar_device must be 0 or 1, got {lidar_device}")
         self.root = Path(root)
@@ -130,10 +186,11 @@ class PandaSetSource(Source):
                                 f"with lidar/poses.json; found: {found}")
             found = [str(s) for s in sequences]
         self._ids = found
-        self.sensor_height = sensor_height
+        self.sensor_height = None if sensor_height is None else float(sensor_height)
         self.lidar_device = lidar_device
         self._meta: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._height: dict[str, float] = {}
+        self._level: dict[str, np.ndarray] = {}
 
     def log_ids(self) -> list[str]:
         return list(self._ids)
@@ -145,9 +202,9 @@ class PandaSetSource(Source):
         return self._lidar_poses(log_id)[0].copy()
 
     def poses(self, log_id: str) -> np.ndarray:
-        ts, world_from_lidar = self._lidar_poses(log_id)
-        lidar_from_ego = invert_rigid(self._ego_from_lidar(log_id))
-        return world_from_lidar @ lidar_from_ego
+        out = self._levelled(log_id).copy()
+        out[:, 2, 3] -= self._sensor_height(log_id)
+        return out
 
     # -- reading -------------------------------------------------------------------------------
     def _lidar_poses(self, log_id: str) -> tuple[np.ndarray, np.ndarray]:
@@ -203,8 +260,8 @@ class PandaSetSource(Source):
             raise DataError(f"{path}: expected a pandas DataFrame, got {type(df).__name__}")
         return df
 
-    def _lidar_points(self, log_id: str, index: int) -> np.ndarray:
-        """``(N, 3) float64`` points of the chosen device in the lidar frame."""
+    def _world_points(self, log_id: str, index: int) -> np.ndarray:
+        """``(N, 3) float64`` points of the chosen device, world frame (metres)."""
         path = self._pickle_path(self.root / log_id / "lidar", index)
         df = self._read_pickle(path)
         missing = [c for c in "xyz" if c not in df.columns]
@@ -217,41 +274,61 @@ class PandaSetSource(Source):
             bad = int(np.flatnonzero(~np.isfinite(world).all(axis=1))[0])
             raise DataError(f"{path} (log {log_id!r}, frame {index}): point {bad} has a "
                             f"non-finite coordinate {world[bad].tolist()}")
-        lidar_from_world = invert_rigid(self._lidar_poses(log_id)[1][index])
-        return world @ lidar_from_world[:3, :3].T + lidar_from_world[:3, 3]
+        return world
 
-    def _ego_from_lidar(self, log_id: str) -> np.ndarray:
-        h = self.sensor_height
-        if h is None:
-            if log_id not in self._height:
-                self._height[log_id] = self._estimate_height(log_id)
-            h = self._height[log_id]
-        out = np.eye(4)
-        out[:3, :3] = _AXES
-        out[2, 3] = h
-        return out
+    def _levelled(self, log_id: str) -> np.ndarray:
+        """``(F, 4, 4)`` gravity-levelled poses at the sensor (``level_pose``), cached per log."""
+        if log_id not in self._level:
+            self._level[log_id] = level_pose(self._lidar_poses(log_id)[1],
+                                             str(self.root / log_id / "lidar" / "poses.json"))
+        return self._level[log_id]
+
+    def _sensor_height(self, log_id: str) -> float:
+        """Metres from the road to the sensor: the option, or the per-log estimate (cached)."""
+        if self.sensor_height is not None:
+            return self.sensor_height
+        if log_id not in self._height:
+            self._height[log_id] = self._estimate_height(log_id)
+        return self._height[log_id]
 
     def _estimate_height(self, log_id: str) -> float:
-        """Sensor height: median height of the lowest returns 5-30 m around the sensor, frame 0."""
-        if self.num_frames(log_id) == 0:
-            return 1.8
-        p = self._lidar_points(log_id, 0)
-        r = np.hypot(p[:, 0], p[:, 1])
-        z = p[(r > 5.0) & (r < 30.0), 2]
-        if len(z) < 50:
-            return 1.8
-        low = z[z < np.percentile(z, 3.0) + 0.3]
-        return float(-np.median(low))
+        """Sensor height of a log: minus the median road-plane height of a few levelled frames.
+
+        Up to ``HEIGHT_FRAMES`` evenly spaced frames are read; each one's points are expressed in
+        the levelled frame centred at the sensor (``level_pose``) and the road is fitted with
+        ``fit_road_plane``. Fits with the road at or above the sensor are discarded. Without any
+        fit, warns and returns ``DEFAULT_SENSOR_HEIGHT``.
+        """
+        n = self.num_frames(log_id)
+        heights: list[float] = []
+        picks = np.zeros(0, np.int64)
+        if n > 0:
+            picks = np.unique(np.round(np.linspace(0, n - 1, min(HEIGHT_FRAMES, n))).astype(int))
+            levelled = self._levelled(log_id)[picks]
+            for index, world_from_level in zip(picks.tolist(), levelled, strict=True):
+                level_from_world = invert_rigid(world_from_level)
+                pts = transform_points(level_from_world, self._world_points(log_id, index))
+                road = fit_road_plane(pts)
+                if road is not None and road.height < 0.0:
+                    heights.append(road.height)
+        if not heights:
+            warnings.warn(f"pandaset source {str(self.root)!r}, log {log_id!r}: no road plane "
+                          f"found 5-30 m around the sensor in {len(picks)} frame(s); "
+                          f"using the default sensor_height {DEFAULT_SENSOR_HEIGHT} m (set the "
+                          "sensor_height option to override)", UserWarning, stacklevel=3)
+            return DEFAULT_SENSOR_HEIGHT
+        return float(-np.median(heights))
 
     def _frame(self, log_id: str, index: int) -> Frame:
         ts, world_from_lidar = self._lidar_poses(log_id)
-        ego_from_lidar = self._ego_from_lidar(log_id)
-        lidar_pts = self._lidar_points(log_id, index)
-        beam = infer_beam(lidar_pts)
-        pts = lidar_pts @ ego_from_lidar[:3, :3].T + ego_from_lidar[:3, 3]
-        pose = world_from_lidar[index] @ invert_rigid(ego_from_lidar)
+        h = self._sensor_height(log_id)
+        world = self._world_points(log_id, index)
+        beam = infer_beam(transform_points(invert_rigid(world_from_lidar[index]), world))
+        pose = self._levelled(log_id)[index].copy()
+        pose[2, 3] -= h
+        pts = transform_points(invert_rigid(pose), world)
         gt, meta = self._cuboids(log_id, index, pose, pts)
-        meta["sensor_height"] = float(ego_from_lidar[2, 3])
+        meta["sensor_height"] = float(h)
         return Frame(pts.astype(np.float32), beam, int(ts[index]), pose, log_id, index, gt, meta)
 
     def _cuboids(self, log_id: str, index: int, world_from_ego: np.ndarray,
