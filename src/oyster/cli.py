@@ -36,6 +36,10 @@ TOOL_COMMANDS: dict[str, tuple[str, str]] = {
                     "the paper's ablation (M1-M6) or baseline suite, one comparison table"),
     "export": ("oyster.commands.export:export",
                "pseudo-labels as AV2 annotations.feather or KITTI label files"),
+    "evaluate": ("oyster.commands.evaluate:evaluate",
+                 "the paper's AP/recall table for any label store against the ground truth"),
+    "check": ("oyster.commands.check:check",
+              "data doctor: frames, points, beams, ground height and tilt, ego motion, poses, GT"),
 }
 
 # name -> ("module:function", one-line help). The function takes the remaining argv list.
