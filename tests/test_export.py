@@ -21,14 +21,17 @@ from oyster.export.common import map_labels
 from oyster.export.kitti import calib_text, kitti_fields, read_kitti_label, read_kitti_log
 from oyster.labelstore import LabelStore
 from oyster.structures import Boxes
+from test_sources_av2 import write_map
 
 LOG = "0c6e62d7-bdfa-3061-8d3d-03b13aa21f68"
 LIDAR = (1.35, 0.02, 1.9)  # the up_lidar in AV2's egovehicle frame (rear-axle origin)
+AXLE = 0.25  # the rear-axle origin above the road (exact in float16 with the road at city z 1.75)
 T0 = 315_967_000_000_000_000
 
 
 def write_av2_log(root, n_frames=3, seed=0):
-    """A minimal AV2 Sensor log: lidar sweeps, city poses, calibration; no annotations.
+    """A minimal AV2 Sensor log: lidar sweeps, city poses, calibration, a flat ground map (the road
+    AXLE below AV2's rear-axle origin); no annotations.
 
     Points are random in AV2's egovehicle frame; returns the log folder and the timestamps.
     """
@@ -56,6 +59,8 @@ def write_av2_log(root, n_frames=3, seed=0):
         "qy": [0.0, 0.0], "qz": [0.0, 0.0], "tx_m": [LIDAR[0], LIDAR[0]],
         "ty_m": [LIDAR[1], LIDAR[1]], "tz_m": [LIDAR[2], 1.7]}),
         folder / "calibration" / "egovehicle_SE3_sensor.feather")
+    write_map(folder, height=lambda x, y: np.full(np.shape(x), 2.0 - AXLE), centre=(101.0, -7.0),
+              box=((90.0, 115.0), (-20.0, 6.0)))
     return folder, ts
 
 
@@ -139,7 +144,8 @@ def test_av2_round_trip_through_the_av2_source(av2_store, tmp_path):
 
 
 def test_av2_hand_computed_row(tmp_path):
-    # One box at ego (10, 2), yaw 90°, no z/h, no label: AV2 centre = ego + up_lidar (x, y).
+    # One box at ego (10, 2), yaw 90°, no z/h, no label: AV2 centre = ego + up_lidar (x, y), and
+    # its height h/2 above oyster's road, which is AXLE below AV2's origin.
     root = tmp_path / "av2"
     write_av2_log(root, n_frames=1)
     cfg = tmp_path / "c.yaml"
@@ -154,7 +160,7 @@ def test_av2_hand_computed_row(tmp_path):
     assert row["category"] == "REGULAR_VEHICLE"
     assert row["tx_m"] == pytest.approx(10.0 + LIDAR[0], abs=1e-6)
     assert row["ty_m"] == pytest.approx(2.0 + LIDAR[1], abs=1e-6)
-    assert row["tz_m"] == pytest.approx(0.75) and row["height_m"] == pytest.approx(1.5)
+    assert row["tz_m"] == pytest.approx(0.75 - AXLE) and row["height_m"] == pytest.approx(1.5)
     assert (row["qw"], row["qz"]) == (pytest.approx(math.sqrt(0.5)), pytest.approx(math.sqrt(0.5)))
     assert row["qx"] == row["qy"] == 0.0
     assert (row["length_m"], row["width_m"]) == (4.0, 2.0)

@@ -11,9 +11,10 @@ Written to ``out/<log_id>/annotations.feather`` with AV2's columns and dtypes::
     num_interior_pts uint32   points of the sweep inside the box (0 without a data source)
 
 Frame: the exact inverse of :class:`oyster.data.sources.av2.AV2Source`. That source moves AV2's
-egovehicle origin (ground below the rear axle) by a pure translation ``(tx, ty, 0)`` of the
-up_lidar (from ``calibration/egovehicle_SE3_sensor.feather``) to the ground below the sensor;
-the exporter adds the same translation back, so that reading the exported file with the ``av2``
+egovehicle origin (the rear-axle centre, about 0.3 m above the road) by a pure translation
+``(tx, ty, road_z)``: the up_lidar's x, y (from ``calibration/egovehicle_SE3_sensor.feather``) and
+the road's height below it (from the log's ground map, or fitted); the exporter adds the same
+translation back, so that reading the exported file with the ``av2``
 source gives the store's boxes again. For labels of any other source there is no AV2 calibration
 and oyster's ego frame is written as the egovehicle frame (origin on the ground below the sensor).
 """
@@ -49,7 +50,8 @@ ANNOTATION_COLUMNS = ("timestamp_ns", "track_uuid", "category", "length_m", "wid
 def av2_offset(source: Any, log_id: str) -> np.ndarray:
     """``(3,) float64`` the AV2 egovehicle position of oyster's ego origin for ``log_id``.
 
-    Non-zero only for the ``av2`` source (the up_lidar's ``(tx, ty, 0)``, or zero with its
+    Non-zero only for the ``av2`` source (the up_lidar's ``(tx, ty)`` and the road height below
+    it, ``(tx, ty, road_z)`` with ``road_z`` < 0; x, y zero with its
     ``origin_below_sensor=False``); zero for every other source and without one.
     """
     from oyster.data.sources.av2 import AV2Source
