@@ -16,7 +16,8 @@ import pytest
 from conftest import AV2_SAMPLE_LOG
 from oyster import ConfigError, DataError
 from oyster.data.sources import AV2Source, SyntheticSource, build_source
-from oyster.data.sources.av2 import CLASS_MAP, GroundMap
+from oyster.data.sources.av2 import CLASS_MAP
+from oyster.data.sources.av2_map import GroundMap
 from oyster.data.sources.base import count_points_in_boxes
 from oyster.export.av2 import av2_offset
 from oyster.geometry.plane import fit_road_plane
