@@ -83,3 +83,23 @@ def test_dbscan_labels_the_converted_frame_like_the_original(converted):
     gt = frames[1].gt.centers
     d = np.linalg.norm(got.centers[:, None, :] - gt[None, :, :], axis=2).min(axis=1)
     assert (d < 1.0).sum() >= 2
+
+
+def test_the_doc_gt_example_writes_a_readable_gt_parquet(converted, tmp_path):
+    """The ``write_gt`` example of docs/byod.md, run on a copy of the converted log."""
+    import shutil
+    import textwrap
+
+    _, root, log = converted
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+              if "write_gt(" in b]
+    assert len(blocks) == 1, "docs/byod.md should show one write_gt example"
+    copy = tmp_path / "oyster"
+    shutil.copytree(root, copy)
+    exec(compile(textwrap.dedent(blocks[0]), "byod.md", "exec"),  # noqa: S102 - our own doc
+         {"root": copy, "log_id": log})
+    src = build_source({"name": "folder", "root": str(copy)})
+    f0, f2 = src.frame(log, 0), src.frame(log, 2)
+    assert list(f0.gt.label) == ["vehicle"] and f0.gt.track_id.tolist() == [7]
+    assert f0.gt.h[0] == np.float32(1.6) and len(f2.gt) == 0
+    assert f0.meta["gt_num_points"].shape == (1,)  # counted from the frame's points

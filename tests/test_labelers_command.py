@@ -90,3 +90,96 @@ def test_workers_give_the_same_files(config, tmp_path):
     for log in one.logs():
         for a, b in zip(one.read(log), two.read(log), strict=True):
             np.testing.assert_array_equal(a.bev, b.bev)
+
+
+# ----------------------------------------------------- labeler parameters: one rule, two commands
+
+AV2_CONFIG = {"data": {"init_args": {"source": {"name": "av2", "root": "nowhere"}}}}
+
+
+def test_labeler_params_for_av2_preset_then_config_then_command():
+    from oyster.selftrain.settings import labeler_params_for
+
+    assert labeler_params_for(AV2_CONFIG, "dbscan") == {"ground_percentile": 30.0}
+    assert labeler_params_for(AV2_CONFIG, "pp_score") == {"ground_percentile": 30.0}
+    # the config's own selftrain.labeler_params (for its labeler), then the command's, key by key
+    cfg = {**AV2_CONFIG, "selftrain": {"labeler_params": {"ground_percentile": 40.0, "eps": 0.5}}}
+    assert labeler_params_for(cfg, "dbscan") == {"ground_percentile": 40.0, "eps": 0.5}
+    assert labeler_params_for(cfg, "dbscan", {"eps": 0.3}) == {"ground_percentile": 40.0,
+                                                               "eps": 0.3}
+    # ...but not for another labeler (dbscan's eps is not pp_score's)
+    assert labeler_params_for(cfg, "pp_score") == {"ground_percentile": 30.0}
+    # sources without a labeler preset: nothing added
+    synth = {"data": {"init_args": {"source": {"name": "synthetic"}}}}
+    assert labeler_params_for(synth, "dbscan") == {}
+    assert labeler_params_for({}, "dbscan", {"eps": 0.2}) == {"eps": 0.2}
+    with pytest.raises(ConfigError, match="labeler_params"):
+        labeler_params_for({"selftrain": {"labeler_params": [30]}}, "dbscan")
+
+
+def test_labeler_params_for_skips_preset_arguments_a_labeler_does_not_take():
+    from oyster.registry import LABELERS
+    from oyster.selftrain.settings import labeler_params_for
+
+    class Plain:
+        def __init__(self, eps: float = 0.4) -> None:
+            self.eps = eps
+
+    LABELERS.register("test_plain_labeler", Plain)
+    try:
+        assert labeler_params_for(AV2_CONFIG, "test_plain_labeler") == {}
+    finally:
+        LABELERS.unregister("test_plain_labeler")
+
+
+@pytest.mark.filterwarnings("ignore:av2 log")
+def test_label_builds_the_av2_labeler_with_ground_percentile_30(tmp_path, monkeypatch):
+    """Regression: `oyster label --config configs/av2.yaml` labelled with the ground percentile
+    50 while `oyster selftrain` used the AV2 preset's 30."""
+    import yaml
+
+    from oyster.data.sources import SyntheticSource
+    from oyster.registry import LABELERS
+    from oyster.structures import Boxes
+    from test_sources_av2 import write_log
+
+    s = SyntheticSource(num_logs=1, frames_per_log=2, seed=9, azimuth_step_deg=2.0)
+    write_log(tmp_path / "av2", [s.frame("synth-000", i) for i in range(2)])
+    cfg = tmp_path / "av2.yaml"
+    cfg.write_text(yaml.safe_dump({"data": {"init_args": {"source": {
+        "name": "av2", "root": str(tmp_path / "av2")}}}}))
+    built = []
+
+    def spy(name, /, **kwargs):
+        built.append((name, kwargs))
+        return lambda frame: Boxes.empty(["score"])
+
+    monkeypatch.setattr(LABELERS, "build", spy)
+    summary = label(str(cfg), str(tmp_path / "out"), split=None)
+    assert summary["labelled"] == 1
+    assert built == [("dbscan", {"ground_percentile": 30.0})]
+    built.clear()
+    label(str(cfg), str(tmp_path / "out2"), split=None, params={"ground_percentile": 20})
+    assert built == [("dbscan", {"ground_percentile": 20})]
+
+
+def test_selftrain_resolves_the_same_labeler_params_as_label():
+    from pathlib import Path
+
+    from oyster.config import load_config
+    from oyster.selftrain.loop import resolve_config
+    from oyster.selftrain.settings import labeler_params_for
+
+    path = Path(__file__).resolve().parents[1] / "configs" / "av2.yaml"
+    cfg = load_config(path)
+    _, settings = resolve_config(cfg)
+    assert settings.labeler_params == {"ground_percentile": 30.0} == labeler_params_for(path)
+    cfg["selftrain"] = {"labeler_params": {"eps": 0.5}}
+    _, settings = resolve_config(cfg)
+    assert settings.labeler_params == {"ground_percentile": 30.0, "eps": 0.5}
+
+
+def test_bad_labeler_params_are_a_config_error(config, tmp_path, capsys):
+    assert main(["label", "--config", config, "--out", str(tmp_path / "o"),
+                 "--params", '{"epss": 0.3}']) == 1
+    assert "epss" in capsys.readouterr().err

@@ -253,3 +253,38 @@ def test_refine_command_errors(tmp_path, capsys):
 
     assert main(["refine", "--labels", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
     assert "--config is required" in capsys.readouterr().err
+
+
+def test_refine_picture_of_a_log_shorter_than_q_warns_and_draws(tmp_path, capsys):
+    """Regression: ``oyster simulate --frames 4``, ``oyster label``, ``oyster refine --picture``
+    crashed with an IndexError in the legend (no box of the log is kept: 4 frames give m̃ <= 3
+    < q = 6), and ignored every box without a word."""
+    from oyster.cli import main
+    from oyster.commands.refine import min_frames_for_kept
+    from oyster.labelstore import LabelStore
+
+    sim = tmp_path / "sim"
+    assert main(["simulate", "--out", str(sim), "--logs", "1", "--frames", "4",
+                 "--options", '{"azimuth_step_deg": 0.8}']) == 0
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"data:\n  init_args:\n    source: {{name: folder, root: {sim}}}\n")
+    assert main(["label", "--config", str(cfg), "--out", str(tmp_path / "r0"),
+                 "--split", "null"]) == 0
+    capsys.readouterr()
+    png = tmp_path / "tracks.png"
+    assert main(["refine", "--labels", str(tmp_path / "r0"), "--out", str(tmp_path / "ref"),
+                 "--config", str(cfg), "--picture", str(png), "--picture_gt", "true"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: log 'synth-000' has 4 labelled frame(s)" in err
+    assert "fewer than the 7" in err and "q = 6" in err
+    assert png.stat().st_size > 10_000
+    got = LabelStore(tmp_path / "ref").read("synth-000")
+    assert sum(len(b) for b in got) > 0 and all(b.ignore.all() for b in got)
+    # no warning without the filter, nor with a q the log can reach
+    assert main(["refine", "--labels", str(tmp_path / "r0"), "--out", str(tmp_path / "ref2"),
+                 "--config", str(cfg), "--q", "3"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert main(["refine", "--labels", str(tmp_path / "r0"), "--out", str(tmp_path / "ref3"),
+                 "--config", str(cfg), "--no-short-filter"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert [min_frames_for_kept(q) for q in (0, 2.5, 6)] == [1, 4, 7]

@@ -11,6 +11,7 @@ from oyster import DataError
 from oyster.data.sources import FolderSource, SyntheticSource, build_source, write_log
 from oyster.data.sources.folder import POSE_COLUMNS
 from oyster.geometry.transforms import se3_from_xyz_yaw
+from oyster.structures import Boxes
 
 
 @pytest.fixture(scope="module")
@@ -191,3 +192,131 @@ def test_gt_frame_out_of_range(tmp_path):
                    folder / "gt.parquet")
     with pytest.raises(DataError, match=r"gt\.parquet: row 0 names frame 7.*0\.\.2"):
         FolderSource(str(tmp_path)).frame("log-a", 0)
+
+
+# --------------------------------------------------------------------- ground truth: gt.parquet
+
+
+def _gt_boxes(heights: bool = True) -> Boxes:
+    cols = {"x": [5.0, 10.0], "y": [0.0, 3.0], "l": [2.0, 1.0], "w": [2.0, 1.0],
+            "yaw": [0.0, 0.3], "label": ["vehicle", "pedestrian"], "track_id": [4, 9]}
+    if heights:
+        cols.update(z=[1.0, 0.9], h=[2.0, 1.8])
+    return Boxes(cols)
+
+
+def _points_log(tmp_path, pts: np.ndarray, n: int = 2):
+    """A log of ``n`` frames whose every frame holds ``pts``."""
+    folder = tmp_path / "log-a"
+    (folder / "points").mkdir(parents=True)
+    for i in range(n):
+        np.savez(folder / "points" / f"{i:06d}.npz", points=pts.astype(np.float32))
+    write_poses(folder, np.arange(n) * 100, [np.eye(4)] * n)
+    return folder
+
+
+# 3 points in the first box (one more above it, z = 2.5 > its top 2.0), 1 in the second
+POINTS = np.array([[5.0, 0.0, 0.5], [5.5, 0.5, 1.0], [4.2, -0.8, 1.9], [5.0, 0.0, 2.5],
+                   [10.0, 3.0, 0.2], [30.0, 0.0, 0.0]])
+
+
+def test_write_gt_round_trip(tmp_path):
+    from oyster.data.sources import write_gt
+
+    _points_log(tmp_path, POINTS, n=3)
+    path = write_gt(tmp_path, "log-a", [_gt_boxes(), None, _gt_boxes()[0]],
+                    num_points=[[7, 8], None, [-1]])
+    assert path == tmp_path / "log-a" / "gt.parquet"
+    schema = pq.read_schema(path)
+    assert {f.name: str(f.type) for f in schema} == {
+        "frame": "int64", "x": "float", "y": "float", "z": "float", "l": "float", "w": "float",
+        "h": "float", "yaw": "float", "label": "string", "track_id": "int64",
+        "num_points": "int64"}
+    src = FolderSource(str(tmp_path))
+    f0, f1, f2 = (src.frame("log-a", i) for i in range(3))
+    assert f0.gt == _gt_boxes() and f2.gt == _gt_boxes()[0]
+    assert len(f1.gt) == 0 and f1.gt.columns == ["x", "y", "l", "w", "yaw", "z", "h", "label",
+                                                 "track_id"]
+    assert f0.meta["gt_num_points"].tolist() == [7, 8]  # the file's counts
+    assert f2.meta["gt_num_points"].tolist() == [3]  # -1: counted in the 3D box
+
+
+def test_gt_num_points_counted_when_the_file_has_none(tmp_path):
+    """3D counts with z/h (the point above the first box is out), BEV counts without."""
+    from oyster.data.sources import write_gt
+
+    _points_log(tmp_path, POINTS)
+    write_gt(tmp_path, "log-a", [_gt_boxes(), _gt_boxes()])
+    f = FolderSource(str(tmp_path)).frame("log-a", 1)
+    assert f.meta["gt_num_points"].tolist() == [3, 1]
+    assert f.meta["gt_num_points"].dtype == np.int64
+    write_gt(tmp_path, "log-a", [_gt_boxes(heights=False), Boxes.empty()])
+    assert "z" not in pq.read_schema(tmp_path / "log-a" / "gt.parquet").names
+    src = FolderSource(str(tmp_path))
+    f = src.frame("log-a", 0)
+    assert f.gt.z is None and f.gt.h is None
+    assert f.meta["gt_num_points"].tolist() == [4, 1]  # BEV: every height
+    g = src.frame("log-a", 1)
+    assert len(g.gt) == 0 and g.gt.z is None and g.meta["gt_num_points"].shape == (0,)
+
+
+def test_gt_label_must_be_a_class_name(tmp_path):
+    folder = _points_log(tmp_path, POINTS)
+    cols = {c: [1.0, 2.0, 3.0] for c in ("x", "y", "z", "l", "w", "h", "yaw")}
+    pq.write_table(pa.table({"frame": [0, 0, 1], **cols, "label": ["vehicle", "cyclist", "Car"],
+                             "track_id": [1, 2, 3]}), folder / "gt.parquet")
+    with pytest.raises(DataError, match=r"log-a/gt\.parquet: row 2: label 'Car' is not a class "
+                                        r"name; expected one of \['vehicle', 'pedestrian', "
+                                        r"'cyclist', 'other'\]"):
+        FolderSource(str(tmp_path)).frame("log-a", 0)
+
+
+def test_gt_bad_columns(tmp_path):
+    folder = _points_log(tmp_path, POINTS)
+    base = {"frame": [0], "x": [1.0], "y": [1.0], "l": [1.0], "w": [1.0], "yaw": [0.0],
+            "label": ["vehicle"], "track_id": [1]}
+    for extra, msg in [({"z": [0.5]}, r"column 'z' without 'h'"),
+                       ({"label": [None]}, r"row 0: column 'label' is null"),
+                       ({"track_id": [1.5]}, r"'track_id' must be an integer column"),
+                       ({"x": ["a"]}, r"column 'x' must be numeric")]:
+        pq.write_table(pa.table({**base, **extra}), folder / "gt.parquet")
+        with pytest.raises(DataError, match=msg):
+            FolderSource(str(tmp_path)).frame("log-a", 0)
+    pq.write_table(pa.table({k: v for k, v in base.items() if k != "label"}),
+                   folder / "gt.parquet")
+    with pytest.raises(DataError, match=r"missing column\(s\) \['label'\]"):
+        FolderSource(str(tmp_path)).frame("log-a", 0)
+
+
+def test_write_gt_errors(tmp_path):
+    from oyster.data.sources import write_gt
+
+    bad = Boxes({**{c: [1.0] for c in ("x", "y", "l", "w")}, "yaw": [0.0], "label": ["truck"]})
+    with pytest.raises(DataError, match=r"frame 1, box 0: label 'truck' is not one of"):
+        write_gt(tmp_path, "log-a", [_gt_boxes(), bad])
+    with pytest.raises(DataError, match=r"frame 0: boxes have no label column"):
+        write_gt(tmp_path, "log-a", [Boxes.from_bev(np.array([[1.0, 1, 1, 1, 0]]))])
+    with pytest.raises(DataError, match=r"frame 1: boxes without z and h while other frames"):
+        write_gt(tmp_path, "log-a", [_gt_boxes(), _gt_boxes(heights=False)])
+    with pytest.raises(DataError, match=r"frame 0: 1 point counts for 2 boxes"):
+        write_gt(tmp_path, "log-a", [_gt_boxes()], num_points=[[3]])
+    assert not (tmp_path / "log-a" / "gt.parquet").exists()
+
+
+def test_write_log_without_point_counts_reads_back_counted(synth, tmp_path):
+    """Frames without ``gt_num_points`` used to be written as -1 and read back as -1 (every box
+    then held "no point"): now they are counted from the points."""
+    from dataclasses import replace
+
+    from oyster.data.sources.base import count_points_in_boxes
+
+    frames = [replace(f, meta={}) for f in synth.frames("synth-000")]
+    write_log(tmp_path, "synth-000", frames)
+    got = FolderSource(str(tmp_path)).frame("synth-000", 1)
+    g = got.gt
+    want = count_points_in_boxes(got.points, np.column_stack([g.x, g.y, g.z, g.l, g.w, g.h,
+                                                              g.yaw]))
+    np.testing.assert_array_equal(got.meta["gt_num_points"], want)
+    # the simulator's own counts (its ray hits per object) agree on which boxes hold points
+    hits = synth.frame("synth-000", 1).meta["gt_num_points"]
+    assert ((want > 0) == (hits > 0)).mean() > 0.9

@@ -96,6 +96,10 @@ def label(
         split: split of the config to label ("train"); a config without splits has one split,
             "all", used whatever the name; null labels every log of the source.
         params: labeler constructor arguments, e.g. '{"eps": 0.3, "ground_percentile": 30}'.
+            They override, key by key, the preset of the config's source (av2:
+            ``ground_percentile`` 30) and the config's ``selftrain.labeler_params`` (when
+            ``labeler`` is the config's ``selftrain.labeler``), the same settings ``oyster
+            selftrain`` labels with (:func:`oyster.selftrain.settings.labeler_params_for`).
         workers: processes labelling logs in parallel.
         shard: "K/N" labels only the logs with position % N == K in the split (0 <= K < N), so
             that N machines can share the work.
@@ -112,12 +116,15 @@ def label(
     from oyster.data.sources.base import build_source
     from oyster.labelstore import LabelStore
     from oyster.registry import LABELERS
+    from oyster.selftrain.settings import labeler_params_for
 
-    params = dict(params or {})
     k, n_shards = parse_shard(shard)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     spec = source_spec(config)
+    # The source's preset, then the config's selftrain.labeler_params, then --params: the same
+    # rule as `oyster selftrain`, so both label a config's data alike.
+    params = labeler_params_for(config, labeler, params)
     source = build_source(spec)
     if split is None:
         log_ids = source.log_ids()
@@ -129,7 +136,10 @@ def label(
             raise ConfigError(f"config {config!r} has no split {split!r}; splits: "
                               f"{sorted(available)}")
         log_ids = list(available[split])
-    labeler_obj = LABELERS.build(labeler, **params)  # fail early on a bad name or parameter
+    try:
+        labeler_obj = LABELERS.build(labeler, **params)  # fail early on a bad name or parameter
+    except TypeError as exc:
+        raise ConfigError(f"oyster label: labeler {labeler!r} with params {params}: {exc}") from exc
     mine = [log for i, log in enumerate(log_ids) if i % n_shards == k]
     store = LabelStore(out)
     todo = [log for log in mine if overwrite or not _done(store, log, source.num_frames(log))]

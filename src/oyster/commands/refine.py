@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,16 @@ def _log_poses(source: Any, log_id: str, frames: np.ndarray, labels: str) -> np.
     return poses[frames]
 
 
+def min_frames_for_kept(q: float) -> int:
+    """The fewest frames a log needs for any of its boxes to reach m̃ >= ``q``.
+
+    A box's consistency is the length of its tracklet *before* it joined (in the longer of the
+    two directions), so a log of ``T`` frames gives at most m̃ = T - 1: with fewer than
+    ``ceil(q) + 1`` frames the short-tracklet filter ignores every box.
+    """
+    return max(int(math.ceil(q)), 0) + 1
+
+
 def refine(
     labels: str,
     out: str | None = None,
@@ -44,7 +56,8 @@ def refine(
 
     Reads the label store ``labels`` (one Parquet file per log), tracks each log in world
     coordinates (poses from the experiment ``config``'s source), marks boxes with temporal
-    consistency m̃ < q as ignored (``--no-short-filter`` to skip), gives the boxes of long
+    consistency m̃ < q as ignored (``--no-short-filter`` to skip; a log with at most q frames
+    cannot reach m̃ >= q, so all its boxes are ignored, with a warning), gives the boxes of long
     tracklets their tracklet's percentile size, anchored at the corner nearest the ego
     (``--no-long-refine`` to skip), and writes the store ``out`` with ``track_id``,
     ``consistency`` and ``ignore`` filled. ``--picture P.png --log L`` also draws log L's
@@ -109,6 +122,11 @@ def refine(
         tracks = track_log(boxes, poses, tracker, log_id=log_id)
         refined = apply_refinement(attach_tracks(boxes, tracks), short_filter=short_filter,
                                    long_refine=long_refine, q=q, percentile=percentile)
+        if short_filter and len(boxes) < min_frames_for_kept(q) and any(len(b) for b in boxes):
+            tqdm.write(f"oyster refine: warning: log {log_id!r} has {len(boxes)} labelled "
+                       f"frame(s), fewer than the {min_frames_for_kept(q)} a tracklet needs to "
+                       f"reach m̃ >= q = {q:g}: every box of this log is marked ignored (label "
+                       f"more frames, lower --q or pass --no-short-filter)", file=sys.stderr)
         if dest is not None:
             src = meta.get("source")
             dest.write(log_id, refined, timestamps_ns=meta.get("timestamps_ns"),

@@ -14,6 +14,7 @@ result uses ``rounds=3`` with long-tracklet refinement only in the last round; A
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -192,3 +193,60 @@ def preset(name: str) -> dict[str, Any]:
     if name not in PRESETS:
         raise ConfigError(f"unknown selftrain preset {name!r}; presets: {', '.join(PRESETS)}")
     return dict(PRESETS[name])
+
+
+def labeler_params_for(
+    config: Mapping[str, Any] | str | os.PathLike[str],
+    labeler: str = "dbscan",
+    params: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The keyword arguments to build ``labeler`` with for the experiment ``config``.
+
+    The one rule every command that labels follows (``oyster label``, ``oyster selftrain``), later
+    sources winning key by key:
+
+    1. the preset of the config's source name (``data.init_args.source.name``; e.g. ``av2`` gives
+       ``ground_percentile: 30``), keeping only the arguments ``labeler`` accepts;
+    2. the config's own ``selftrain.labeler_params``, when ``labeler`` is the config's
+       ``selftrain.labeler`` (default ``dbscan``): they are that labeler's arguments;
+    3. ``params``, the command's own (``oyster label --params``), passed as given.
+
+    Args:
+        config: an experiment config (mapping, or the YAML file's path).
+        labeler: the registered labeler name (``LABELERS``) about to be built.
+        params: the command's parameters, or None.
+
+    Returns:
+        a new dict of constructor arguments.
+    """
+    import inspect
+
+    from oyster.config import load_config, source_spec
+    from oyster.registry import LABELERS
+
+    cfg = load_config(config) if isinstance(config, (str, os.PathLike)) else config
+    factory = LABELERS.get(labeler)  # a clear error on an unknown name
+    try:
+        sig = inspect.signature(factory)
+        takes_any = any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values())
+        accepted = set(sig.parameters)
+    except (TypeError, ValueError):  # no signature to read: pass everything
+        takes_any, accepted = True, set()
+    out: dict[str, Any] = {}
+    from_preset = PRESETS.get(source_spec(cfg).name, {}).get("labeler_params", {})
+    out.update({k: v for k, v in from_preset.items() if takes_any or k in accepted})
+    section = cfg.get("selftrain") if isinstance(cfg, Mapping) else None
+    if section is not None:
+        if not isinstance(section, Mapping):
+            raise ConfigError(f"config key 'selftrain' must be a mapping, got {section!r}")
+        own = section.get("labeler_params")
+        if own is not None and not isinstance(own, Mapping):
+            raise ConfigError(f"config key 'selftrain.labeler_params': expected a mapping of "
+                              f"labeler arguments, got {own!r}")
+        if own and section.get("labeler", _FIELDS["labeler"].default) == labeler:
+            out.update(own)
+    if params is not None:
+        if not isinstance(params, Mapping):
+            raise ConfigError(f"labeler params must be a mapping, got {params!r}")
+        out.update(params)
+    return out

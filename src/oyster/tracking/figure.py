@@ -1,9 +1,10 @@
 """The tracklets of one log over time in BEV (the paper's Figure 3, for our data).
 
 Every box of every frame is drawn in the *log frame* (the world frame with the ego of the log's
-first frame at the origin, x forward), one colour per forward tracklet: solid outlines for kept
-boxes, dashed for boxes the short-tracklet filter ignores, dotted for the extrapolated boxes that
-fill missed detections; a thin line joins each tracklet's centres and the ego's path is black.
+first frame at the origin, x forward), one colour per forward tracklet (:data:`PALETTE`, no greys:
+ground truth is light grey): solid outlines for kept boxes, dashed for boxes the short-tracklet
+filter ignores, dotted for the extrapolated boxes that fill missed detections; a thin line joins
+each tracklet's centres and the ego's path is black.
 Headless: builds a ``matplotlib.figure.Figure`` directly (Agg), never pyplot.
 """
 
@@ -17,6 +18,31 @@ import numpy as np
 
 from oyster.structures import FULL_RANGE, Boxes, Region
 from oyster.tracking.consistency import LogTracks, to_log_frame, track_log
+
+#: Colour of the ground-truth outlines (light grey, drawn under the tracklets).
+GROUND_TRUTH_GREY = "#bfbfbf"
+
+#: One colour per forward tracklet, cycled with :data:`PALETTE_STRIDE`: matplotlib's ``tab10``
+#: without its grey (``#7f7f7f``), so that no tracklet can be mistaken for ground truth or for the
+#: neutral legend entries; every colour is saturated (a test keeps them away from all greys).
+PALETTE: tuple[str, ...] = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
+                            "#e377c2", "#bcbd22", "#17becf")
+
+#: Step through :data:`PALETTE` between consecutive track ids (coprime with its length, so every
+#: colour is used): neighbouring ids get clearly different colours.
+PALETTE_STRIDE = 4
+
+#: Colour of the legend's line-style entries (kept / ignored / filled-in: the boxes themselves are
+#: coloured by tracklet).
+_LEGEND_STYLE_COLOR = "0.25"
+
+
+def tracklet_colors(track_id: np.ndarray | int) -> np.ndarray:
+    """``(..., 4)`` RGBA in [0, 1] of track ids (any ints; -1, untracked, gets a colour too)."""
+    from matplotlib.colors import to_rgba_array
+
+    rgba = to_rgba_array(PALETTE)
+    return rgba[(np.asarray(track_id, np.int64) * PALETTE_STRIDE) % len(PALETTE)]
 
 
 def _outline(bev: np.ndarray) -> np.ndarray:
@@ -45,8 +71,8 @@ def tracklet_figure(
         poses: ``(T, 4, 4)`` float64 ``world_from_ego``.
         tracks: the :func:`track_log` result whose forward tracklets give the filled-in boxes
             (computed from ``boxes_per_frame`` if None).
-        gt_per_frame: optional ground truth per frame, drawn in light grey (the part inside
-            ``region`` of each frame's ego frame).
+        gt_per_frame: optional ground truth per frame, drawn in light grey
+            (:data:`GROUND_TRUTH_GREY`; the part inside ``region`` of each frame's ego frame).
         region: the labelled region, ego frame (default the full range).
         every: draw every ``every``-th frame only (1 = all).
         title: axes title.
@@ -58,6 +84,7 @@ def tracklet_figure(
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     poses = np.asarray(poses, np.float64)
     t_total = len(boxes_per_frame)
@@ -70,11 +97,19 @@ def tracklet_figure(
     fig = Figure(figsize=(size_in, size_in))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    cmap = __import__("matplotlib").colormaps["tab20"]
+    color = tracklet_colors
+    # Legend entries, one per kind of line actually drawn (proxies: a collection of no segments
+    # has no colour for the legend to copy, and a tracklet's colour would misrepresent the rest).
+    handles: list[Line2D] = []
 
-    def color(tid: np.ndarray) -> np.ndarray:
-        # a stride of 7 through the 20 colours: consecutive ids get clearly different colours
-        return cmap(((np.asarray(tid) * 7) % 20) / 19.999)
+    def add(segments: list[np.ndarray], colors: list[np.ndarray], label: str,
+            **style: object) -> None:
+        segs = np.concatenate(segments) if segments else np.zeros((0, 5, 2))
+        if not len(segs):
+            return
+        ax.add_collection(LineCollection(segs, colors=np.concatenate(colors), **style))
+        handles.append(Line2D([], [], color=_LEGEND_STYLE_COLOR, linewidth=1.0,
+                              linestyle=style.get("linestyles", "solid"), label=label))
 
     if gt_per_frame is not None:
         # ground truth of the labelled region only (sources may list actors far beyond it)
@@ -82,8 +117,10 @@ def tracklet_figure(
         gt_world = to_log_frame(gt, poses)
         segs = [_outline(g) for g, s in zip(gt_world, shown, strict=True) if s and len(g)]
         if segs:
-            ax.add_collection(LineCollection(np.concatenate(segs), colors="0.75", linewidths=2.0,
-                                             zorder=1, label="ground truth"))
+            ax.add_collection(LineCollection(np.concatenate(segs), colors=GROUND_TRUTH_GREY,
+                                             linewidths=2.0, zorder=1))
+            handles.append(Line2D([], [], color=GROUND_TRUTH_GREY, linewidth=2.0,
+                                  label="ground truth"))
 
     kept, ignored, kept_c, ign_c = [], [], [], []
     for b, bev, s in zip(boxes_per_frame, world, shown, strict=True):
@@ -96,13 +133,8 @@ def tracklet_figure(
         kept_c.append(color(tid[~ign]))
         ignored.append(out[ign])
         ign_c.append(color(tid[ign]))
-    if kept:
-        ax.add_collection(LineCollection(np.concatenate(kept), colors=np.concatenate(kept_c),
-                                         linewidths=1.0, zorder=3, label="kept"))
-    if ignored and sum(len(x) for x in ignored):
-        ax.add_collection(LineCollection(np.concatenate(ignored), colors=np.concatenate(ign_c),
-                                         linewidths=1.0, linestyles="dashed", zorder=3,
-                                         label="ignored (m̃ < q)"))
+    add(kept, kept_c, "kept (colour: tracklet)", linewidths=1.0, zorder=3)
+    add(ignored, ign_c, "ignored (m̃ < q)", linewidths=1.0, linestyles="dashed", zorder=3)
     filled, filled_c, paths, path_c = [], [], [], []
     for tr in tracks.forward.tracklets:
         gap = (tr.detection < 0) & shown[tr.frames]
@@ -112,17 +144,17 @@ def tracklet_figure(
         if len(tr) > 1:
             paths.append(tr.bev[:, :2])
             path_c.append(color(tr.track_id))
-    if filled:
-        ax.add_collection(LineCollection(np.concatenate(filled), colors=np.concatenate(filled_c),
-                                         linewidths=0.8, linestyles="dotted", zorder=2,
-                                         label="filled-in (extrapolated)"))
+    add(filled, filled_c, "filled-in (extrapolated)", linewidths=0.8, linestyles="dotted",
+        zorder=2)
     if paths:
         ax.add_collection(LineCollection(paths, colors=path_c, linewidths=0.6, alpha=0.7,
                                          zorder=2))
     if t_total:
         ego = np.linalg.inv(poses[0]) @ poses
-        ax.plot(ego[:, 0, 3], ego[:, 1, 3], color="k", linewidth=1.5, zorder=4, label="ego path")
+        (line,) = ax.plot(ego[:, 0, 3], ego[:, 1, 3], color="k", linewidth=1.5, zorder=4,
+                          label="ego path")
         ax.plot(ego[:1, 0, 3], ego[:1, 1, 3], "k^", zorder=4)
+        handles.append(line)
     # frame the labels and the ego path (not far-away ground truth)
     pts = [bev[:, :2] for bev, sh in zip(world, shown, strict=True) if sh and len(bev)]
     if t_total:
@@ -139,7 +171,8 @@ def tracklet_figure(
     ax.set_ylabel("y (m, left)")
     n_tracks = len({int(i) for b in boxes_per_frame for i in b.get("track_id", [])})
     ax.set_title(title or f"{t_total} frames, {n_tracks} tracklets")
-    ax.legend(loc="upper right", fontsize=8)
+    if handles:
+        ax.legend(handles=handles, loc="upper right", fontsize=8)
     return fig
 
 

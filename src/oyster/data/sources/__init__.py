@@ -7,7 +7,7 @@ the default), ``folder`` (oyster's own on-disk format), ``pandaset`` and ``av2``
 
 from oyster.data.sources.av2 import AV2Source
 from oyster.data.sources.base import Source, SourceSpec, build_source
-from oyster.data.sources.folder import FolderSource, write_log
+from oyster.data.sources.folder import FolderSource, write_gt, write_log
 from oyster.data.sources.pandaset import PandaSetSource
 from oyster.data.sources.synthetic import SyntheticSource
 
@@ -19,5 +19,6 @@ __all__ = [
     "SourceSpec",
     "SyntheticSource",
     "build_source",
+    "write_gt",
     "write_log",
 ]
