@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from oyster import cli
-from oyster.commands import check as chk
+from oyster.data import diagnostics as diag
 from oyster.data.sources.folder import write_log
 from oyster.data.sources.synthetic import SyntheticSource
 
@@ -70,7 +70,7 @@ def drive():
     """The 4 frames of a driving synthetic log (ego along +x), ground truth included."""
     source = SyntheticSource(**{**SYNTH, "num_logs": 1})
     frames = list(source.frames("synth-000"))
-    assert chk.motion_heading(source.poses("synth-000"),
+    assert diag.motion_heading(source.poses("synth-000"),
                               source.timestamps("synth-000")).status == "forward"
     return frames
 
@@ -79,23 +79,23 @@ def drive():
 
 
 def test_sample_frames_evenly_spaced_with_ends():
-    assert chk.sample_frames(100, 5) == [0, 25, 50, 74, 99]
-    assert chk.sample_frames(3, 10) == [0, 1, 2]
-    assert chk.sample_frames(7, 0) == list(range(7))
-    assert chk.sample_frames(0, 5) == []
+    assert diag.sample_frames(100, 5) == [0, 25, 50, 74, 99]
+    assert diag.sample_frames(3, 10) == [0, 1, 2]
+    assert diag.sample_frames(7, 0) == list(range(7))
+    assert diag.sample_frames(0, 5) == []
 
 
 def test_ego_displacements_in_own_frame():
     # ego heading +90° in the world, driving 1 m along world +y per step: +x in its own frame
     poses = np.stack([_rot_z(90.0) for _ in range(3)])
     poses[:, 1, 3] = [0.0, 1.0, 2.0]
-    np.testing.assert_allclose(chk.ego_displacements(poses), [[1, 0, 0], [1, 0, 0]], atol=1e-12)
+    np.testing.assert_allclose(diag.ego_displacements(poses), [[1, 0, 0], [1, 0, 0]], atol=1e-12)
 
 
 def test_circular_median_across_the_seam():
     a = np.radians([179.0, -179.0, 178.0])
-    assert abs(abs(chk.circular_median_deg(a)) - 179.0) < 1e-9
-    assert chk.circular_median_deg(np.radians([-10.0, 5.0, 20.0])) == pytest.approx(5.0)
+    assert abs(abs(diag.circular_median_deg(a)) - 179.0) < 1e-9
+    assert diag.circular_median_deg(np.radians([-10.0, 5.0, 20.0])) == pytest.approx(5.0)
 
 
 def _straight(n: int, step_m: float, heading_deg: float = 0.0) -> np.ndarray:
@@ -112,16 +112,16 @@ TS = np.arange(20, dtype=np.int64) * 100_000_000  # 10 Hz
 def test_motion_along_a_wrong_axis_is_an_error(heading, axis):
     # poses fixed, the ego frame rotated: world motion +x is `axis` in the rotated ego frame
     poses = _straight(20, 1.0) @ _rot_z(-heading)
-    m = chk.motion_heading(poses, TS)
+    m = diag.motion_heading(poses, TS)
     assert (m.status, m.axis, m.moving_steps) == ("wrong direction", axis, 19)
     assert m.speed_median_mps == pytest.approx(10.0)
-    assert [f.severity for f in chk.motion_findings(m)] == ["error"]
+    assert [f.severity for f in diag.motion_findings(m)] == ["error"]
 
 
 def test_motion_forward_with_a_little_turn_passes():
-    m = chk.motion_heading(_straight(20, 1.0, heading_deg=0.0) @ _rot_z(-15.0), TS)
+    m = diag.motion_heading(_straight(20, 1.0, heading_deg=0.0) @ _rot_z(-15.0), TS)
     assert m.status == "forward" and m.heading_deg == pytest.approx(15.0)
-    assert chk.motion_findings(m) == []
+    assert diag.motion_findings(m) == []
 
 
 def test_parked_ego_with_pose_jitter_is_not_an_error():
@@ -129,34 +129,34 @@ def test_parked_ego_with_pose_jitter_is_not_an_error():
     still = np.stack([np.eye(4)] * 20)
     small = still.copy()
     small[:, :3, 3] += rng.normal(0.0, 0.01, (20, 3))  # 1 cm: under MIN_SPEED_MPS
-    assert chk.motion_heading(small, TS).status == "not moving"
+    assert diag.motion_heading(small, TS).status == "not moving"
     large = still.copy()
     large[:, :2, 3] += rng.normal(0.0, 0.1, (20, 2))  # 10 cm: "moving" in random directions
-    m = chk.motion_heading(large, TS)
+    m = diag.motion_heading(large, TS)
     assert m.status == "no direction"
-    assert [f.severity for f in chk.motion_findings(m)] == ["warning"]
+    assert [f.severity for f in diag.motion_findings(m)] == ["warning"]
 
 
 def test_motion_along_z_is_an_error():
     poses = _straight(20, 1.0)
     poses[:, 2, 3], poses[:, 0, 3] = poses[:, 0, 3], 0.0
-    m = chk.motion_heading(poses, TS)
+    m = diag.motion_heading(poses, TS)
     assert (m.status, m.axis) == ("wrong direction", "+z")
 
 
 def test_frame_timing_duplicates_and_gaps():
     ts = TS.copy()
     ts[5] = ts[4]
-    t = chk.frame_timing(ts)
+    t = diag.frame_timing(ts)
     assert (t.non_increasing, t.first_non_increasing) == (1, 4)
-    (f,) = chk.timing_findings(t, ts)
+    (f,) = diag.timing_findings(t, ts)
     assert f.severity == "error" and "frames 4 and 5" in f.message and "\n" not in f.message
     gap = np.r_[TS[:10], TS[10:] + 2_000_000_000]
-    t = chk.frame_timing(gap)
+    t = diag.frame_timing(gap)
     assert (t.gaps, t.worst_gap, t.dt_median_s) == (1, 9, pytest.approx(0.1))
-    assert [f.severity for f in chk.timing_findings(t)] == ["warning"]
-    micro = chk.frame_timing(TS // 1000)  # microseconds given as nanoseconds
-    assert "nanoseconds" in chk.timing_findings(micro)[0].message
+    assert [f.severity for f in diag.timing_findings(t)] == ["warning"]
+    micro = diag.frame_timing(TS // 1000)  # microseconds given as nanoseconds
+    assert "nanoseconds" in diag.timing_findings(micro)[0].message
 
 
 def test_non_rigid_frames():
@@ -164,31 +164,31 @@ def test_non_rigid_frames():
     poses[1, :3, :3] *= 1.01  # scaled
     poses[2, :3, :3] = np.diag([1.0, 1.0, -1.0])  # a reflection (det -1)
     poses[3, 3, 0] = 0.5
-    np.testing.assert_array_equal(chk.non_rigid_frames(poses), [1, 2, 3])
-    assert chk.non_rigid_frames(np.stack([_rot_z(30.0)] * 3)).size == 0
+    np.testing.assert_array_equal(diag.non_rigid_frames(poses), [1, 2, 3])
+    assert diag.non_rigid_frames(np.stack([_rot_z(30.0)] * 3)).size == 0
 
 
 def test_ground_thresholds():
     def g(h, t):
-        return [f.severity for f in chk.ground_findings(chk.Ground(h, t, h, h, 3, 3))]
+        return [f.severity for f in diag.ground_findings(diag.Ground(h, t, h, h, 3, 3))]
 
     assert g(0.05, 1.5) == []
     assert g(0.3, 0.0) == ["warning"]
     assert g(-1.8, 0.0) == ["error"]
     assert g(0.0, 3.0) == ["warning"]
     assert g(0.0, 8.0) == ["error"]
-    assert [f.severity for f in chk.ground_findings(chk.Ground(None, None, None, None, 0, 3))
+    assert [f.severity for f in diag.ground_findings(diag.Ground(None, None, None, None, 0, 3))
             ] == ["error"]
 
 
 def test_gt_point_counts_fallbacks(drive):
     f = drive[0]
-    known, how = chk.gt_point_counts(f)
+    known, how = diag.gt_point_counts(f)
     assert how == "source"
-    counted, how = chk.gt_point_counts(dataclasses.replace(f, meta={}))
+    counted, how = diag.gt_point_counts(dataclasses.replace(f, meta={}))
     assert how == "3d" and (counted > 0).mean() > 0.9
     bev_only = f.gt.__class__.from_bev(f.gt.bev)
-    bev, how = chk.gt_point_counts(dataclasses.replace(f, gt=bev_only, meta={}))
+    bev, how = diag.gt_point_counts(dataclasses.replace(f, gt=bev_only, meta={}))
     assert how == "bev" and np.all(bev >= counted)
 
 
@@ -206,12 +206,12 @@ def test_synthetic_world_passes_and_writes_json(tmp_path, capsys):
     report = json.loads(out.read_text())
     assert report["source"] == "synthetic"
     assert report["summary"] == {"logs": 2, "ok": 2, "warnings": 0, "errors": 0}
-    assert report["thresholds"]["ground_warn_height_m"] == chk.GROUND_WARN_HEIGHT_M
+    assert report["thresholds"]["ground_warn_height_m"] == diag.GROUND_WARN_HEIGHT_M
     moving, parked = report["logs"]
     for log in report["logs"]:
         assert log["status"] == "ok" and log["findings"] == []
         assert abs(log["ground"]["height_m"]) < 0.05
-        assert log["ground"]["tilt_deg"] < chk.GROUND_WARN_TILT_DEG
+        assert log["ground"]["tilt_deg"] < diag.GROUND_WARN_TILT_DEG
         assert log["frames_checked"] == [0, 3]
         assert log["points"]["beams"] == 64 and log["points"]["min"] > 10_000
         assert log["timing"]["dt_median_s"] == pytest.approx(0.1)
