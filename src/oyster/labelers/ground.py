@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oyster.errors import DataError
+
 # The plane maths lives in geometry; re-exported here, where the labeler recipe uses it.
 from oyster.geometry.plane import fit_plane_ransac, plane_height
 from oyster.labelers.cluster import Neighbourhood, neighbourhood

@@ -4,8 +4,9 @@ A label store with scores (detections) or without meaningful ones (DBSCAN boxes 
 matched frame by frame against the source's ground truth with
 :class:`oyster.metrics.DetectionMetrics` (at most 100 boxes per frame, the paper's budget); boxes
 flagged ``ignore`` are left out, and so is the ground truth that the evaluation rule ignores
-(``oyster.groundtruth``: the paper's classes, boxes with a point). The result is a plain ``{key: float}`` dict (``ap@iou0.5``,
-``recall@dtc1/40-80m``, …; NaN where there is no ground truth), ready for JSON.
+(``oyster.groundtruth``: the paper's classes, boxes with a point). The result is a plain
+``{key: float}`` dict (``ap@iou0.5``, ``recall@dtc1/40-80m``, …; NaN where there is no ground
+truth), ready for JSON.
 """
 
 from __future__ import annotations

@@ -370,9 +370,8 @@ class SelfTrainingLoop:
     @property
     def gt(self) -> Any:
         if self._gt is None:
-            from oyster.selftrain.evaluate import GroundTruthCache
-
             from oyster.groundtruth import EvaluatedGroundTruth
+            from oyster.selftrain.evaluate import GroundTruthCache
 
             rule = EvaluatedGroundTruth.coerce(_get(self.fit_config, "data.init_args.evaluated_gt"))
             self._gt = GroundTruthCache(self.source, rule)
