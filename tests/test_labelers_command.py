@@ -167,7 +167,7 @@ def test_selftrain_resolves_the_same_labeler_params_as_label():
     from pathlib import Path
 
     from oyster.config import load_config
-    from oyster.selftrain.loop import resolve_config
+    from oyster.selftrain.config import resolve_config
     from oyster.selftrain.settings import labeler_params_for
 
     path = Path(__file__).resolve().parents[1] / "configs" / "av2.yaml"

@@ -260,7 +260,7 @@ def test_refine_picture_of_a_log_shorter_than_q_warns_and_draws(tmp_path, capsys
     crashed with an IndexError in the legend (no box of the log is kept: 4 frames give m̃ <= 3
     < q = 6), and ignored every box without a word."""
     from oyster.cli import main
-    from oyster.commands.refine import min_frames_for_kept
+    from oyster.selftrain.steps import min_frames_for_kept
     from oyster.labelstore import LabelStore
 
     sim = tmp_path / "sim"

@@ -12,7 +12,7 @@ from oyster import Boxes, ConfigError, Region
 from oyster.geometry import points_in_boxes
 from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS, FINAL, SEED
 from oyster.selftrain.experiments import plan
-from oyster.selftrain.loop import initial_region, step_seed
+from oyster.selftrain.steps import initial_region, step_seed
 from oyster.selftrain.report import csv_text, markdown_tables
 from oyster.selftrain.settings import PRESETS, SelfTrainSettings, coerce_settings
 from oyster.selftrain.state import RunDir, changed_keys, fingerprint, flatten
@@ -186,7 +186,7 @@ def test_plan_cuts_runs_to_the_rounds_their_rows_need():
 
 def test_persistence_filter_keeps_a_subset_and_boxes_without_points():
     from oyster.data.sources import SourceSpec, build_source
-    from oyster.selftrain.loop import persistence_filter
+    from oyster.labelers.persistence import persistence_filter
 
     src = build_source(SourceSpec.coerce({"name": "synthetic", "options": {
         "num_logs": 1, "frames_per_log": 5, "seed": 0, "azimuth_step_deg": 1.0,
@@ -207,7 +207,7 @@ def test_persistence_filter_keeps_a_subset_and_boxes_without_points():
 
 def test_resolve_config_fills_defaults_and_reads_the_selftrain_section():
     from oyster.config import load_config
-    from oyster.selftrain.loop import resolve_config
+    from oyster.selftrain.config import resolve_config
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml")
     cfg["selftrain"] = {"rounds": 1, "long_refine": "every"}
@@ -259,11 +259,10 @@ def test_ablation_comparison_table_is_well_formed(tmp_path):
 
 def test_canonical_boxes_keep_the_rectangle_with_length_the_long_side():
     from oyster.geometry import box_corners
-    from oyster.selftrain.loop import canonical_boxes
 
     b = Boxes.from_bev(np.array([[10.0, 2.0, 1.8, 4.5, 0.3], [5.0, -1.0, 4.0, 2.0, -2.0]]),
                        score=np.array([0.9, 0.5]))
-    c = canonical_boxes(b)
+    c = b.canonical()
     assert np.allclose(c.l, [4.5, 4.0]) and np.allclose(c.w, [1.8, 2.0])
     assert np.isclose(c.yaw[0], 0.3 + np.pi / 2) and np.isclose(c.yaw[1], -2.0)
     assert np.allclose(c.score, b.score)
@@ -294,7 +293,7 @@ def test_regression_training_after_inference_mode_in_one_process():
 def test_builtin_default_is_configs_synthetic_yaml():
     from oyster.config import load_config
     from oyster.selftrain.cli import BUILTIN_DEFAULT
-    from oyster.selftrain.loop import resolve_config
+    from oyster.selftrain.config import resolve_config
     from oyster.selftrain.state import changed_keys
 
     builtin, _ = resolve_config(BUILTIN_DEFAULT)

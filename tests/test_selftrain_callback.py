@@ -14,7 +14,8 @@ from lightning.pytorch.callbacks import Callback
 from oyster.config import load_config
 from oyster.errors import ConfigError
 from oyster.labelstore import LabelStore
-from oyster.selftrain.loop import SelfTrainingLoop, _instantiate_cli, _set
+from oyster.selftrain.config import instantiate_cli, set_path
+from oyster.selftrain.loop import SelfTrainingLoop
 
 SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
 
@@ -43,13 +44,13 @@ def fitted(tmp_path_factory):
     # rounds=1: round 0 for epoch 0, round 1 (labels predicted after epoch 0) for epoch 1
     loop = SelfTrainingLoop(config, run_dir, settings={"rounds": 1, "score_threshold": 0.0,
                                                         "initial_range": 10.0})
-    cfg = loop._round_config(0, "fit")
-    _set(cfg, "trainer.max_epochs", 2)
-    _set(cfg, "trainer.limit_val_batches", 0)
-    _set(cfg, "trainer.num_sanity_val_steps", 0)
+    cfg = loop.round_config(0, "fit")
+    set_path(cfg, "trainer.max_epochs", 2)
+    set_path(cfg, "trainer.limit_val_batches", 0)
+    set_path(cfg, "trainer.num_sanity_val_steps", 0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cli = _instantiate_cli(cfg)
+        cli = instantiate_cli(cfg)
         recorder = Recorder()
         cli.trainer.callbacks[:0] = [recorder, loop.as_callback(epochs_per_round=1)]
         cli.trainer.fit(cli.model, datamodule=cli.datamodule)
@@ -72,13 +73,13 @@ def test_callback_labels_are_the_detections_of_the_weights_after_the_round(fitte
     # Predict with the weights at the end of epoch 0 through the ordinary Trainer.predict path:
     # the callback's in-fit prediction must give the same boxes.
     loop, cli, rec = fitted
-    cfg = loop._round_config(0, "predict")
-    _set(cfg, "data.init_args.labels", None)
-    _set(cfg, "prediction.output_dir", str(tmp_path / "ref"))
-    _set(cfg, "prediction.score_threshold", 0.0)
+    cfg = loop.round_config(0, "predict")
+    set_path(cfg, "data.init_args.labels", None)
+    set_path(cfg, "prediction.output_dir", str(tmp_path / "ref"))
+    set_path(cfg, "prediction.score_threshold", 0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ref = _instantiate_cli(cfg)
+        ref = instantiate_cli(cfg)
         ref.model.load_state_dict(rec.weights[0])
         ref.trainer.predict(ref.model, datamodule=ref.datamodule, return_predictions=False)
     got, want = LabelStore(loop.run_dir.labels(1)), LabelStore(tmp_path / "ref")

@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterator
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
-from oyster.errors import RegistryError
+from oyster.errors import ConfigError, RegistryError
 
 T = TypeVar("T", bound=Callable[..., Any])
 
@@ -131,8 +131,15 @@ class Registry:
         )
 
     def build(self, name: str, /, **kwargs: Any) -> Any:
-        """Call the factory registered as ``name`` with ``kwargs``."""
-        return self.get(name)(**kwargs)
+        """Call the factory registered as ``name`` with ``kwargs``.
+
+        The arguments are checked against the factory's signature first: an unknown or missing
+        parameter is a ``ConfigError`` naming the component, the parameter, the closest accepted
+        name and every accepted one, before any work starts.
+        """
+        factory = self.get(name)
+        check_arguments(factory, kwargs, f"{self.kind} {name!r}")
+        return factory(**kwargs)
 
     def names(self) -> list[str]:
         """Sorted registered names (built-ins and plugins loaded)."""
@@ -153,6 +160,39 @@ class Registry:
         return f"Registry({self.kind!r}, {sorted(self._factories)})"
 
 
+def check_arguments(factory: Callable[..., Any], kwargs: dict[str, Any], what: str) -> None:
+    """Raise ``ConfigError`` unless ``factory(**kwargs)`` binds to its signature.
+
+    The message names ``what`` (e.g. ``"labeler 'dbscan'"``), the unknown or missing parameter,
+    the closest accepted name, and every accepted one. Factories without a readable signature
+    (some builtins) are not checked.
+    """
+    import inspect
+
+    try:
+        sig = inspect.signature(factory)
+    except (TypeError, ValueError):
+        return
+    try:
+        sig.bind(**kwargs)
+    except TypeError as exc:
+        params = sig.parameters.values()
+        accepted = [p.name for p in params
+                    if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        unknown = [k for k in kwargs if k not in accepted]
+        hint = ""
+        if unknown and not any(p.kind is p.VAR_KEYWORD for p in params):
+            # A shared prefix (eps / epsilon) says more than an edit distance.
+            close = [a for a in accepted if unknown[0].startswith(a) or a.startswith(unknown[0])]
+            close = close or difflib.get_close_matches(unknown[0], accepted, n=1, cutoff=0.5)
+            hint = f" Did you mean {close[0]!r}?" if close else ""
+            problem = f"unknown parameter(s) {unknown}"
+        else:
+            problem = str(exc)
+        raise ConfigError(f"{what}: {problem}.{hint} Accepted parameters: "
+                          f"{', '.join(accepted) or '(none)'}") from None
+
+
 def _qualname(obj: Any) -> str:
     return f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', repr(obj))}"
 
@@ -170,6 +210,7 @@ __all__ = [
     "TRACKERS",
     "REFINERS",
     "DETECTORS",
+    "check_arguments",
     "load_plugins",
     "PLUGIN_GROUP",
 ]

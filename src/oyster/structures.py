@@ -289,6 +289,19 @@ class Boxes:
         return self.with_columns(**{c: arr[:, i] for i, c in enumerate(BEV_COLUMNS)})
 
     # -- geometry ------------------------------------------------------------------------------
+    def canonical(self) -> Boxes:
+        """The same rectangles with ``l >= w``: where ``l < w`` the sides swap and ``yaw`` turns by
+        +90° (wrapped to ``[-pi, pi)``). Other columns are kept."""
+        if not len(self):
+            return self
+        bev = self.bev.astype(np.float64)
+        swap = bev[:, 2] < bev[:, 3]
+        if not swap.any():
+            return self
+        bev[swap, 2], bev[swap, 3] = bev[swap, 3], bev[swap, 2].copy()
+        bev[swap, 4] += np.pi / 2
+        return self.with_bev(bev)
+
     def crop(self, region: Region | Sequence[float]) -> Boxes:
         """The boxes whose centre lies in ``region``."""
         return self[Region.coerce(region).contains(self.centers)]

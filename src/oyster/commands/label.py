@@ -23,39 +23,20 @@ def parse_shard(shard: str | None) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def label_one_log(source: Any, labeler: Any, log_id: str, progress: bool = False) -> list[Any]:
-    """Boxes of every frame of ``log_id``: ``labeler.label_log(source, log_id)`` when the labeler
-    has it (labelers that need neighbouring frames), else ``labeler(frame)`` frame by frame."""
-    if hasattr(labeler, "label_log"):
-        return list(labeler.label_log(source, log_id, progress=progress))
-    from tqdm import tqdm
-
-    n = source.num_frames(log_id)
-    return [labeler(source.frame(log_id, i))
-            for i in tqdm(range(n), desc=log_id, unit="frame", disable=not progress, leave=False)]
-
-
-def _write_log(source: Any, labeler: Any, store: Any, log_id: str, name: str, round_: int,
-               progress: bool) -> int:
-    boxes = label_one_log(source, labeler, log_id, progress)
-    store.write(log_id, boxes, timestamps_ns=source.timestamps(log_id),
-                frame_indices=list(range(len(boxes))), round=round_, source=name)
-    return sum(len(b) for b in boxes)
-
-
 def _init_worker(spec: Any, name: str, params: dict[str, Any], out: str, round_: int) -> None:
     from oyster.data.sources.base import build_source
-    from oyster.labelstore import LabelStore
     from oyster.registry import LABELERS
 
     _WORKER.update(source=build_source(spec), labeler=LABELERS.build(name, **params),
-                   store=LabelStore(out), name=name, round=round_)
+                   out=out, name=name, round=round_)
 
 
 def _work(log_id: str) -> tuple[str, int]:
+    from oyster.selftrain.steps import seed_labels
+
     w = _WORKER
-    return log_id, _write_log(w["source"], w["labeler"], w["store"], log_id, w["name"],
-                              w["round"], progress=False)
+    return log_id, seed_labels(w["labeler"], w["source"], [log_id], w["out"], w["name"],
+                               w["round"], progress=False)
 
 
 def _done(store: Any, log_id: str, n_frames: int) -> bool:
@@ -117,6 +98,7 @@ def label(
     from oyster.labelstore import LabelStore
     from oyster.registry import LABELERS
     from oyster.selftrain.settings import labeler_params_for
+    from oyster.selftrain.steps import seed_labels
 
     k, n_shards = parse_shard(shard)
     if workers < 1:
@@ -136,10 +118,7 @@ def label(
             raise ConfigError(f"config {config!r} has no split {split!r}; splits: "
                               f"{sorted(available)}")
         log_ids = list(available[split])
-    try:
-        labeler_obj = LABELERS.build(labeler, **params)  # fail early on a bad name or parameter
-    except TypeError as exc:
-        raise ConfigError(f"oyster label: labeler {labeler!r} with params {params}: {exc}") from exc
+    labeler_obj = LABELERS.build(labeler, **params)  # fail early on a bad name or parameter
     mine = [log for i, log in enumerate(log_ids) if i % n_shards == k]
     store = LabelStore(out)
     todo = [log for log in mine if overwrite or not _done(store, log, source.num_frames(log))]
@@ -147,8 +126,8 @@ def label(
     bar = tqdm(total=len(todo), desc=f"label ({labeler})", unit="log")
     if workers == 1 or len(todo) <= 1:
         for log_id in todo:
-            summary["boxes"] += _write_log(source, labeler_obj, store, log_id, labeler, round,
-                                           progress=True)
+            summary["boxes"] += seed_labels(labeler_obj, source, [log_id], out, labeler, round,
+                                            progress=True)
             summary["labelled"] += 1
             bar.update()
     else:

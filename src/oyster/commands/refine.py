@@ -2,39 +2,15 @@
 
 from __future__ import annotations
 
-import math
-import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oyster.errors import ConfigError, DataError
 
-
-def _log_poses(source: Any, log_id: str, frames: np.ndarray, labels: str) -> np.ndarray:
-    """``(F, 4, 4)`` poses of the label file's frames (its frame indices into the source's log)."""
-    try:
-        poses = np.asarray(source.poses(log_id), dtype=np.float64)
-    except DataError as exc:
-        raise DataError(f"labels {labels!r}, log {log_id!r}: no poses in the config's source: "
-                        f"{exc}") from exc
-    if len(frames) and (frames.min() < 0 or frames.max() >= len(poses)):
-        raise DataError(
-            f"labels {labels!r}, log {log_id!r}: frame indices {int(frames.min())}.."
-            f"{int(frames.max())} but the source has {len(poses)} poses for this log"
-        )
-    return poses[frames]
-
-
-def min_frames_for_kept(q: float) -> int:
-    """The fewest frames a log needs for any of its boxes to reach m̃ >= ``q``.
-
-    A box's consistency is the length of its tracklet *before* it joined (in the longer of the
-    two directions), so a log of ``T`` frames gives at most m̃ = T - 1: with fewer than
-    ``ceil(q) + 1`` frames the short-tracklet filter ignores every box.
-    """
-    return max(int(math.ceil(q)), 0) + 1
+if TYPE_CHECKING:
+    from oyster.selftrain.steps import RefinedLog
 
 
 def refine(
@@ -81,13 +57,10 @@ def refine(
     Returns:
         per log: ``boxes``, ``ignored`` (fraction), ``tracklets``.
     """
-    from tqdm import tqdm
-
     from oyster.config import source_spec
     from oyster.data.sources.base import build_source
     from oyster.labelstore import LabelStore
-    from oyster.refine import apply_refinement
-    from oyster.tracking import attach_tracks, track_log
+    from oyster.selftrain.steps import RefineOptions, refine_labels
 
     if out is None and picture is None:
         raise ConfigError("oyster refine: give --out (refined labels) and/or --picture (a PNG)")
@@ -112,26 +85,12 @@ def refine(
         if out is None:
             chosen = [log]
     source = build_source(source_spec(config))
-    dest = LabelStore(out) if out is not None else None
+    options = RefineOptions(tracker=tracker, short_filter=short_filter, long_refine=long_refine,
+                            q=q, percentile=percentile)
     summary: dict[str, dict[str, float]] = {}
-    for log_id in tqdm(chosen, desc="refine", unit="log"):
-        meta = store.metadata(log_id)
-        boxes = store.read(log_id)
-        frames = np.asarray(meta["frame_indices"], dtype=np.int64)
-        poses = _log_poses(source, log_id, frames, labels)
-        tracks = track_log(boxes, poses, tracker, log_id=log_id)
-        refined = apply_refinement(attach_tracks(boxes, tracks), short_filter=short_filter,
-                                   long_refine=long_refine, q=q, percentile=percentile)
-        if short_filter and len(boxes) < min_frames_for_kept(q) and any(len(b) for b in boxes):
-            tqdm.write(f"oyster refine: warning: log {log_id!r} has {len(boxes)} labelled "
-                       f"frame(s), fewer than the {min_frames_for_kept(q)} a tracklet needs to "
-                       f"reach m̃ >= q = {q:g}: every box of this log is marked ignored (label "
-                       f"more frames, lower --q or pass --no-short-filter)", file=sys.stderr)
-        if dest is not None:
-            src = meta.get("source")
-            dest.write(log_id, refined, timestamps_ns=meta.get("timestamps_ns"),
-                       frame_indices=frames, round=meta.get("round"),
-                       source=f"{src}+refine" if src else "refine")
+
+    def report(log_id: str, result: RefinedLog) -> None:
+        refined = result.boxes
         n = sum(len(b) for b in refined)
         ign = sum(int(b.get("ignore", np.zeros(0, bool)).sum()) for b in refined)
         ids = {int(i) for b in refined for i in b.get("track_id", [])}
@@ -142,10 +101,13 @@ def refine(
 
             gt = None
             if picture_gt:
-                gt = [source.frame(log_id, int(i)).gt for i in frames]
-            save_tracklet_png(picture, refined, poses, tracks=tracks, gt_per_frame=gt,
-                              every=every, title=f"{log_id}: {len(ids)} tracklets, "
-                              f"{ign}/{n} boxes ignored (m̃ < {q:g})")
+                gt = [source.frame(log_id, int(i)).gt for i in result.frames]
+            save_tracklet_png(picture, refined, result.poses, tracks=result.tracks,
+                              gt_per_frame=gt, every=every,
+                              title=f"{log_id}: {len(ids)} tracklets, {ign}/{n} boxes ignored "
+                              f"(m̃ < {q:g})")
+
+    refine_labels(source, labels, out, chosen, options, on_log=report, progress=True)
     total = sum(s["boxes"] for s in summary.values())
     ignored = sum(s["boxes"] * s["ignored"] for s in summary.values())
     where = f" -> {str(Path(out))!r}" if out is not None else ""

@@ -8,7 +8,7 @@
 
 The driver (``oyster selftrain``, :meth:`SelfTrainingLoop.run`) is the core: a fresh Trainer per
 stage, every step resumable, DDP-aware. This adapter runs the same steps (the loop's seed and
-refine steps, its settings and its run-directory layout: ``round_k/labels``, ``round_k/targets``)
+refine steps from :mod:`oyster.selftrain.steps`, its settings and its run-directory layout: ``round_k/labels``, ``round_k/targets``)
 from a user's own Trainer, for code that already owns its training loop:
 
 * ``setup`` (fit): the seed labels and round 0's targets (tracked and filtered), and the
@@ -55,7 +55,7 @@ class SelfTrainingCallback(Callback):
         if stage != "fit":
             return
         from oyster.data.datamodule import OysterDataModule
-        from oyster.selftrain.loop import initial_region
+        from oyster.selftrain.steps import initial_region
 
         if trainer.world_size > 1:
             raise ConfigError("SelfTrainingCallback runs in one process; under DDP run the driver "
@@ -68,8 +68,8 @@ class SelfTrainingCallback(Callback):
         rd.root.mkdir(parents=True, exist_ok=True)
         if not rd.targets(0).is_dir():
             if not rd.labels(0).is_dir():
-                loop._seed_step()
-            loop._refine_step(0)
+                loop.seed_step()
+            loop.refine_step(0)
         region = initial_region(loop.grid_region, loop.settings.initial_range)
         dm.set_training_labels(rd.targets(0), None if region == loop.grid_region else region)
         # Lightning rebuilds the training loader (and so reads the new targets) every N epochs.
@@ -86,7 +86,7 @@ class SelfTrainingCallback(Callback):
         with rd.staged(k + 1, rd.labels(k + 1)) as tmp:
             self._predict(trainer, pl_module, tmp, k + 1)
             loop.complete_store(tmp, loop.train_split, k + 1)
-        loop._refine_step(k + 1)
+        loop.refine_step(k + 1)
         trainer.datamodule.set_training_labels(rd.targets(k + 1), None)
         self.round = k + 1
 

@@ -33,16 +33,15 @@ import copy
 import os
 import signal
 import time
-import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from lightning.pytorch.callbacks import Callback
 
 from oyster.errors import ConfigError, DataError
-from oyster.geometry import points_in_boxes
+from oyster.selftrain import steps
+from oyster.selftrain.config import full_config, get_path, instantiate_cli, resolve_config
 from oyster.selftrain.ranks import (
     ProcessRank,
     StepFollower,
@@ -51,137 +50,16 @@ from oyster.selftrain.ranks import (
     trainer_rank,
     write_failure,
 )
-from oyster.selftrain.settings import SelfTrainSettings, coerce_settings
+from oyster.selftrain.settings import SelfTrainSettings
 from oyster.selftrain.state import RunDir, atomic_write_json, remove
-from oyster.structures import Boxes, Region
+from oyster.selftrain.steps import StepName
+from oyster.structures import Region
 
 # Test hook: ``OYSTER_SELFTRAIN_KILL_AT=round_1/fit/epoch_0`` SIGKILLs the process at that point
 # (after the named step or epoch checkpoint is durable), to test resumption with a real kill.
 KILL_ENV = "OYSTER_SELFTRAIN_KILL_AT"
 
 Hook = Callable[[str], None]
-
-
-# -- config resolution ------------------------------------------------------------------------
-def _cli_kwargs() -> dict[str, Any]:
-    from oyster.data.datamodule import OysterDataModule
-    from oyster.models.detector import DetectorModule
-
-    # The same construction as oyster.lightning_cli.cli (so `selftrain` reads `fit`'s config),
-    # without the config-saving callback: the run directory keeps the one config.yaml.
-    return dict(
-        model_class=DetectorModule,
-        datamodule_class=OysterDataModule,
-        subclass_mode_model=True,
-        subclass_mode_data=True,
-        run=False,
-        auto_configure_optimizers=False,
-        trainer_defaults={"accelerator": "auto"},
-        save_config_callback=None,
-        parser_kwargs={"parser_mode": "yaml"},
-    )
-
-
-def _quiet_cli(cls: type, args: Mapping[str, Any]) -> Any:
-    import warnings
-
-    with warnings.catch_warnings():
-        # LightningCLI warns when a program given `args` also has command-line arguments (ours
-        # are the selftrain options); and DetectorModule overrides the batch transfer hooks.
-        warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter.*")
-        warnings.filterwarnings("ignore", message=".*You have overridden `(transfer_batch_to_"
-                                "device|on_after_batch_transfer)`.*")
-        return cls(args=dict(args), **_cli_kwargs())
-
-
-def _parse_only_cli(args: Mapping[str, Any]) -> Any:
-    from oyster.lightning_cli import OysterCLI
-
-    class _ParseOnly(OysterCLI):
-        def instantiate_classes(self) -> None:  # resolve defaults, build nothing
-            pass
-
-    return _quiet_cli(_ParseOnly, args)
-
-
-def _instantiate_cli(args: Mapping[str, Any]) -> Any:
-    from oyster.lightning_cli import OysterCLI
-
-    return _quiet_cli(OysterCLI, args)
-
-
-def resolve_config(config: Mapping[str, Any]) -> tuple[dict[str, Any], SelfTrainSettings]:
-    """The fully resolved fit config (every default filled in) and the ``selftrain`` settings.
-
-    ``config`` is a LightningCLI config mapping (``model``, ``data``, ``trainer``,
-    ``seed_everything``) with an optional top-level ``selftrain`` mapping. The labeler's
-    parameters follow :func:`~oyster.selftrain.settings.labeler_params_for` (the preset of the
-    data source's name, e.g. AV2's ground percentile 30, under the section's
-    ``labeler_params``), as ``oyster label`` does.
-    """
-    import yaml
-
-    from oyster.selftrain.settings import labeler_params_for
-
-    cfg = copy.deepcopy(dict(config))
-    settings = coerce_settings(cfg.pop("selftrain", None))
-    try:
-        parsed = _parse_only_cli(cfg)
-    except SystemExit as exc:  # jsonargparse reports config errors by exiting
-        raise ConfigError(f"selftrain: invalid fit config (the parser's message is above; exit "
-                          f"status {exc.code})") from None
-    fit = yaml.safe_load(parsed.parser.dump(parsed.config))
-    if not isinstance(fit.get("seed_everything"), int) or isinstance(fit["seed_everything"], bool):
-        # Reproducible resumption needs a fixed run seed.
-        fit["seed_everything"] = 0
-    params = labeler_params_for({**fit, "selftrain": settings.to_dict()}, settings.labeler)
-    if params != settings.labeler_params:
-        settings = settings.replace(labeler_params=params)
-    return fit, settings
-
-
-def full_config(fit: Mapping[str, Any], settings: SelfTrainSettings) -> dict[str, Any]:
-    return {**copy.deepcopy(dict(fit)), "selftrain": settings.to_dict()}
-
-
-def step_seed(base: int, round_index: int, step: str) -> int:
-    """The seed of one step: a function of the run seed, the round and the step name only."""
-    return int(np.random.SeedSequence([int(base) & 0xFFFFFFFF, int(round_index),
-                                       zlib.crc32(step.encode())]).generate_state(1)[0] >> 1)
-
-
-def _set(cfg: dict[str, Any], dotted: str, value: Any) -> None:
-    node = cfg
-    keys = dotted.split(".")
-    for k in keys[:-1]:
-        if not isinstance(node.get(k), dict):
-            node[k] = {}
-        node = node[k]
-    node[keys[-1]] = value
-
-
-def _get(cfg: Mapping[str, Any], dotted: str, default: Any = None) -> Any:
-    node: Any = cfg
-    for k in dotted.split("."):
-        if not isinstance(node, Mapping) or k not in node:
-            return default
-        node = node[k]
-    return node
-
-
-def _round_of(step: str) -> int:
-    """``"round_2/fit"`` → 2."""
-    return int(step.split("/")[0].split("_")[1])
-
-
-def initial_region(grid_region: Region, initial_range: float | None) -> Region:
-    """Round 0's training region: x in [x0, x0 + X], |y| <= X / 2, within the grid's region."""
-    if initial_range is None:
-        return grid_region
-    r = float(initial_range)
-    x_max = min(grid_region.x_max, grid_region.x_min + r)
-    y_min, y_max = max(grid_region.y_min, -r / 2), min(grid_region.y_max, r / 2)
-    return Region(grid_region.x_min, x_max, y_min, y_max)
 
 
 # -- the loop ---------------------------------------------------------------------------------
@@ -226,10 +104,10 @@ class SelfTrainingLoop:
         self.seed = int(self.fit_config["seed_everything"])
         self._source: Any = None
         self._gt: Any = None
-        self.grid_region = Region.coerce(_get(self.fit_config, "data.init_args.grid.region"))
-        splits = _get(self.fit_config, "data.init_args.splits")
-        self.train_split = _get(self.fit_config, "data.init_args.train_split")
-        self.val_split = _get(self.fit_config, "data.init_args.val_split")
+        self.grid_region = Region.coerce(get_path(self.fit_config, "data.init_args.grid.region"))
+        splits = get_path(self.fit_config, "data.init_args.splits")
+        self.train_split = get_path(self.fit_config, "data.init_args.train_split")
+        self.val_split = get_path(self.fit_config, "data.init_args.val_split")
         if self.train_split is None:
             raise ConfigError("selftrain needs data.init_args.train_split (the logs to label)")
         self._splits = splits
@@ -238,24 +116,24 @@ class SelfTrainingLoop:
     # -- bookkeeping -----------------------------------------------------------------------
     def steps(self) -> list[tuple[str, Callable[[], None]]]:
         """Every step of the run, in order: ``(name, function)``."""
-        out: list[tuple[str, Callable[[], None]]] = [("round_0/seed", self._seed_step)]
+        out: list[tuple[str, Callable[[], None]]] = [(str(StepName(0, "seed")), self.seed_step)]
         for k in range(self.settings.rounds + 1):
             out += [
-                (f"round_{k}/refine", lambda k=k: self._refine_step(k)),
-                (f"round_{k}/fit", lambda k=k: self._fit_step(k)),
-                (f"round_{k}/predict", lambda k=k: self._predict_step(k)),
-                (f"round_{k}/eval", lambda k=k: self._eval_step(k)),
+                (str(StepName(k, "refine")), lambda k=k: self.refine_step(k)),
+                (str(StepName(k, "fit")), lambda k=k: self.fit_step(k)),
+                (str(StepName(k, "predict")), lambda k=k: self.predict_step(k)),
+                (str(StepName(k, "eval")), lambda k=k: self.eval_step(k)),
             ]
         n = self.settings.rounds + 1
-        out.append((f"round_{n}/eval", lambda: self._eval_step(n, detector=False)))
+        out.append((str(StepName(n, "eval")), lambda: self.eval_step(n, detector=False)))
         return out
 
     def collective(self, step: str) -> bool:
         """Whether ``step`` runs a Trainer stage in every process (fit, predict, the detector
         half of eval) rather than on rank 0 alone."""
-        what = step.split("/")[1]
-        return what in ("fit", "predict") or (what == "eval"
-                                               and _round_of(step) <= self.settings.rounds)
+        name = StepName.parse(step)
+        return name.kind in ("fit", "predict") or (name.kind == "eval"
+                                                    and name.round <= self.settings.rounds)
 
     @property
     def rank(self) -> ProcessRank:
@@ -272,7 +150,7 @@ class SelfTrainingLoop:
             else:
                 # Lightning knows the rank (launcher variables, SLURM, torchrun) once a Trainer
                 # exists, before it launches anything.
-                self._rank = trainer_rank(_instantiate_cli(self._round_config(0, "fit")).trainer)
+                self._rank = trainer_rank(instantiate_cli(self.round_config(0, "fit")).trainer)
         return self._rank
 
     def as_callback(self, epochs_per_round: int) -> Any:
@@ -309,7 +187,7 @@ class SelfTrainingLoop:
             changed = rd.check_config(self.config, config_yaml, self.force_new_round, first)
             if changed and first is not None:
                 # The first incomplete step restarts under the new config: drop its partial fit.
-                remove(rd.partial_checkpoint(_round_of(first)).parent)
+                remove(rd.partial_checkpoint(StepName.parse(first).round).parent)
                 print(f"oyster selftrain: config changed ({', '.join(changed[:10])}); "
                       f"continuing from {first}")
         else:
@@ -326,7 +204,7 @@ class SelfTrainingLoop:
         for name, func in steps:
             if rd.done(name):
                 continue
-            k = _round_of(name)
+            k = StepName.parse(name).round
             print(f"oyster selftrain: {name}")
             start = time.perf_counter()
             try:
@@ -363,7 +241,7 @@ class SelfTrainingLoop:
         if self._source is None:
             from oyster.data.sources import SourceSpec, build_source
 
-            spec = SourceSpec.coerce(_get(self.fit_config, "data.init_args.source"))
+            spec = SourceSpec.coerce(get_path(self.fit_config, "data.init_args.source"))
             self._source = build_source(spec)
         return self._source
 
@@ -373,7 +251,8 @@ class SelfTrainingLoop:
             from oyster.groundtruth import EvaluatedGroundTruth
             from oyster.selftrain.evaluate import GroundTruthCache
 
-            rule = EvaluatedGroundTruth.coerce(_get(self.fit_config, "data.init_args.evaluated_gt"))
+            rule = EvaluatedGroundTruth.coerce(
+                get_path(self.fit_config, "data.init_args.evaluated_gt"))
             self._gt = GroundTruthCache(self.source, rule)
         return self._gt
 
@@ -387,16 +266,14 @@ class SelfTrainingLoop:
                               f"{sorted(self._splits)}")
         return list(self._splits[split])
 
-    # -- steps -----------------------------------------------------------------------------
-    def _seed_step(self) -> None:
-        from oyster.labelstore import LabelStore
+    # -- steps (bodies in oyster.selftrain.steps) --------------------------------------------
+    def seed_step(self) -> None:
+        """``round_0/seed``: the seed labeler over the training logs → ``round_0/labels``, and
+        over the validation logs → ``round_0/seed_val``."""
         from oyster.registry import LABELERS
 
         s = self.settings
-        try:
-            labeler = LABELERS.build(s.labeler, **s.labeler_params)
-        except TypeError as exc:
-            raise ConfigError(f"selftrain.labeler_params for {s.labeler!r}: {exc}") from exc
+        labeler = LABELERS.build(s.labeler, **s.labeler_params)
         rd = self.run_dir
         for split, final in ((self.train_split, rd.labels(0)),
                              (self.val_split, rd.round_dir(0) / "seed_val")):
@@ -404,89 +281,39 @@ class SelfTrainingLoop:
             if not logs:
                 continue
             with rd.staged(0, final) as tmp:
-                store = LabelStore(tmp)
-                for log_id in logs:
-                    boxes = label_log(labeler, self.source, log_id)
-                    store.write(log_id, boxes, timestamps_ns=self.source.timestamps(log_id),
-                                round=0, source=s.labeler)
+                steps.seed_labels(labeler, self.source, logs, tmp, name=s.labeler)
 
-    def _refine_step(self, k: int) -> None:
-        from oyster.labelstore import LabelStore
-
+    def refine_options(self, k: int) -> steps.RefineOptions:
+        """What round ``k``'s refine step does, from the settings and the schedule."""
         s = self.settings
+        return steps.RefineOptions(
+            canonical=s.canonical_boxes, persistence=s.persistence_filter and k >= 1,
+            labeler_params=dict(s.labeler_params), persistence_threshold=s.persistence_threshold,
+            tracking=s.tracking, tracker=s.tracker, short_filter=s.short_filter,
+            long_refine=s.refine_long(k), q=s.q, percentile=s.percentile)
+
+    def refine_step(self, k: int) -> None:
+        """``round_k/refine``: ``round_k/labels`` → ``round_k/targets``."""
         rd = self.run_dir
-        src = LabelStore(rd.labels(k))
-        long_refine = s.refine_long(k)
         with rd.staged(k, rd.targets(k)) as tmp:
-            dest = LabelStore(tmp)
-            for log_id in self.split_logs(self.train_split):
-                if not src.has(log_id):
-                    raise DataError(f"{src.root}: no labels for training log {log_id!r}")
-                meta = src.metadata(log_id)
-                boxes = src.read(log_id)
-                frames = np.asarray(meta["frame_indices"], dtype=np.int64)
-                if s.canonical_boxes:
-                    boxes = [canonical_boxes(b) for b in boxes]
-                if s.persistence_filter and k >= 1:
-                    boxes = persistence_filter(self.source, log_id, frames, boxes,
-                                               s.labeler_params, s.persistence_threshold)
-                if s.tracking:
-                    from oyster.refine import refine_log
+            steps.refine_labels(self.source, rd.labels(k), tmp, self.split_logs(self.train_split),
+                                self.refine_options(k), round_index=k)
 
-                    poses = np.asarray(self.source.poses(log_id), dtype=np.float64)[frames]
-                    boxes = refine_log(boxes, poses, tracker=s.tracker,
-                                       short_filter=s.short_filter, long_refine=long_refine,
-                                       q=s.q, percentile=s.percentile, log_id=log_id)
-                dest.write(log_id, boxes, timestamps_ns=meta.get("timestamps_ns"),
-                           frame_indices=frames, round=k,
-                           source=f"{meta.get('source') or 'labels'}+refine")
+    def round_config(self, k: int, step: str) -> dict[str, Any]:
+        """The fit config of round ``k``'s ``step`` (``steps.round_config``)."""
+        return steps.round_config(self.fit_config, self.seed, k, step, self.run_dir.round_dir(k))
 
-    def _round_config(self, k: int, step: str) -> dict[str, Any]:
-        cfg = copy.deepcopy(self.fit_config)
-        seed = step_seed(self.seed, k, step)
-        cfg["seed_everything"] = seed
-        _set(cfg, "data.init_args.seed", seed)
-        _set(cfg, "model.init_args.target_seed", seed)
-        _set(cfg, "trainer.enable_checkpointing", False)
-        _set(cfg, "trainer.logger", False)
-        _set(cfg, "trainer.default_root_dir", str(self.run_dir.round_dir(k)))
-        return cfg
-
-    def _fit_step(self, k: int) -> None:
-        import torch
-
+    def fit_step(self, k: int) -> None:
+        """``round_k/fit``: train on ``round_k/targets`` (round 0: the initial range)."""
         s = self.settings
         rd = self.run_dir
-        cfg = self._round_config(k, "fit")
-        _set(cfg, "data.init_args.labels", str(rd.targets(k)))
-        # No validation inside the fit: the eval step scores every round on the validation logs
-        # once, after training (validating each epoch would cost a full pass per epoch).
-        _set(cfg, "trainer.limit_val_batches", 0)
-        _set(cfg, "trainer.num_sanity_val_steps", 0)
-        if s.ray_drop is not None:
-            _set(cfg, "data.init_args.ray_drop.enabled", bool(s.ray_drop))
-        region = initial_region(self.grid_region, s.initial_range) if k == 0 else None
-        _set(cfg, "data.init_args.train_region",
-             None if region is None or region == self.grid_region else
-             {"x_min": region.x_min, "x_max": region.x_max, "y_min": region.y_min,
-              "y_max": region.y_max})
-        cli = _instantiate_cli(cfg)
-        model, dm, trainer = cli.model, cli.datamodule, cli.trainer
-        partial = rd.partial_checkpoint(k)
-        ckpt_path = str(partial) if partial.is_file() else None
-        if ckpt_path is None and k > 0 and s.init == "finetune":
-            state = torch.load(rd.checkpoint(k - 1), map_location="cpu", weights_only=True)
-            model.load_state_dict(state["state_dict"])
-        trainer.callbacks.append(EpochCheckpoint(partial, lambda e: self._checkpoint(
-            f"round_{k}/fit/epoch_{e}")))
-        trainer.fit(model, datamodule=dm, ckpt_path=ckpt_path)
-        final = rd.checkpoint(k)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = final.with_name(f".{final.name}.tmp")
-        trainer.save_checkpoint(tmp)  # under DDP: rank 0 writes, every rank waits for it
-        if trainer.is_global_zero:
-            os.replace(tmp, final)
-            remove(partial.parent)
+        region = (steps.initial_region(self.grid_region, s.initial_range) if k == 0
+                  else None)
+        init_from = rd.checkpoint(k - 1) if k > 0 and s.init == "finetune" else None
+        steps.fit_round(self.round_config(k, "fit"), rd.targets(k), rd.partial_checkpoint(k),
+                        rd.checkpoint(k), region, self.grid_region, ray_drop=s.ray_drop,
+                        init_from=init_from,
+                        on_epoch=lambda e: self._checkpoint(f"round_{k}/fit/epoch_{e}"))
 
     def _predict(self, k: int, step: str, split: str, final: Path, threshold: float,
                  label_round: int) -> None:
@@ -494,44 +321,26 @@ class SelfTrainingLoop:
 
         Collective: under DDP every rank writes the files of its own logs into one staging
         folder, and rank 0 moves it into place once all have written."""
-        import torch
-
         out = self.run_dir.shared_stage(k, final)
-        cfg = self._round_config(k, step)
-        _set(cfg, "data.init_args.labels", None)
-        _set(cfg, "data.init_args.predict_split", split)
-        _set(cfg, "prediction.output_dir", str(out))
-        _set(cfg, "prediction.score_threshold", float(threshold))
-        _set(cfg, "prediction.round", label_round)
-        _set(cfg, "prediction.source", "detector")
-        cli = _instantiate_cli(cfg)
-        state = torch.load(self.run_dir.checkpoint(k), map_location="cpu", weights_only=True)
-        cli.model.load_state_dict(state["state_dict"])
-        # Under DDP each rank writes the files of its own logs; the writer's teardown waits
-        # until every rank's files exist.
-        cli.trainer.predict(cli.model, datamodule=cli.datamodule, return_predictions=False)
+        steps.predict_round(self.round_config(k, step), self.run_dir.checkpoint(k), out, split,
+                            threshold, label_round)
         if self.rank.is_zero:
             self.complete_store(out, split, label_round)
             self.run_dir.commit(out, final)
 
     def complete_store(self, out: Path, split: str, label_round: int) -> None:
-        """Give every log of ``split`` a file in the store at ``out`` (empty frames for a log
-        the predictor wrote nothing for: a missing file would read as "no labels")."""
-        from oyster.labelstore import LabelStore
+        """Give every log of ``split`` a file in the store at ``out``
+        (:func:`~oyster.selftrain.steps.complete_store`)."""
+        steps.complete_store(out, self.source, self.split_logs(split), label_round)
 
-        store = LabelStore(out)
-        for log_id in self.split_logs(split):
-            if not store.has(log_id):
-                n = self.source.num_frames(log_id)
-                store.write(log_id, [Boxes.empty()] * n,
-                            timestamps_ns=self.source.timestamps(log_id), round=label_round,
-                            source="detector")
-
-    def _predict_step(self, k: int) -> None:
+    def predict_step(self, k: int) -> None:
+        """``round_k/predict``: detect on the training logs → ``round_{k+1}/labels``."""
         self._predict(k, "predict", self.train_split, self.run_dir.labels(k + 1),
                       self.settings.score_threshold, k + 1)
 
-    def _eval_step(self, k: int, detector: bool = True) -> None:
+    def eval_step(self, k: int, detector: bool = True) -> None:
+        """``round_k/eval``: the detector on the validation logs, metrics of the round's labels,
+        pictures → ``round_k/metrics.json``."""
         from oyster.selftrain.evaluate import evaluate_store
 
         rd = self.run_dir
@@ -592,112 +401,3 @@ class SelfTrainingLoop:
                                  region=self.grid_region,
                                  title=f"round {k} {what}: {log_id} frame {i}")
                 save_figure(fig, out / f"{what.replace(' ', '_')}_{log_id}_{i:04d}.png", dpi=80)
-
-
-# -- pieces ---------------------------------------------------------------------------------
-def label_log(labeler: Any, source: Any, log_id: str) -> list[Boxes]:
-    """Seed boxes of every frame of one log.
-
-    A labeler with a ``label_log(source, log_id)`` method (one that needs several frames, such as
-    PP-score) labels the whole log at once; otherwise it is called on each frame.
-    """
-    from tqdm import tqdm
-
-    if hasattr(labeler, "label_log"):
-        import inspect
-
-        # A whole-log labeler shows its own progress bar when it can (pp_score: ~1 s a frame).
-        if "progress" in inspect.signature(labeler.label_log).parameters:
-            return list(labeler.label_log(source, log_id, progress=True))
-        return list(labeler.label_log(source, log_id))
-    n = source.num_frames(log_id)
-    return [labeler(source.frame(log_id, i))
-            for i in tqdm(range(n), desc=f"seed labels {log_id}", unit="frame", leave=False)]
-
-
-def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list[Boxes],
-                       labeler_params: Mapping[str, Any],
-                       threshold: float | None = None) -> list[Boxes]:
-    """MODEST's filter: drop boxes whose points are persistent (median PP score > threshold).
-
-    The PP scores are the ``pp_score`` labeler's (same window, radius and ground removal, from
-    ``labeler_params``); ``threshold`` defaults to its ``max_cluster_score`` (0.7), the same cut
-    that drops persistent clusters from its seed labels. Boxes without points are kept.
-
-    Args:
-        frames: ``(T,)`` frame indices of ``boxes`` (one ``Boxes`` per frame, ego frame).
-    """
-    from oyster.labelers.pp_score import PPScoreLabeler
-
-    params = {k: v for k, v in labeler_params.items()
-              if k in PPScoreLabeler.__init__.__code__.co_varnames}
-    pp = PPScoreLabeler(**params)
-    cut = pp.max_cluster_score if threshold is None else float(threshold)
-    n = source.num_frames(log_id)
-    cache: dict[int, tuple[np.ndarray, Any, np.ndarray]] = {}
-
-    def prepared(i: int) -> tuple[np.ndarray, Any, np.ndarray]:
-        if i not in cache:
-            f = source.frame(log_id, i)
-            cache[i] = (*pp.non_ground(f), f.pose)
-            for old in [j for j in cache if j < i - pp.window]:
-                del cache[old]
-        return cache[i]
-
-    from tqdm import tqdm
-
-    out = []
-    for i, b in tqdm(list(zip(frames.tolist(), boxes, strict=True)),
-                     desc=f"persistence filter {log_id}", unit="frame", leave=False):
-        if not len(b):
-            out.append(b)
-            continue
-        window = pp.window_indices(int(i), list(range(n)))
-        pts, _, pose = prepared(int(i))
-        context = [prepared(j) for j in window if j != i]
-        scores = pp.scores(pts, pose, context) if context else np.zeros(len(pts))
-        inside = points_in_boxes(pts[:, :2], b.bev)  # (M, B) bool (oyster.geometry)
-        counts = inside.sum(axis=0)
-        # Median of each box's point scores: NaN outside the box, nanmedian per column.
-        vals = np.where(inside, scores[:, None], np.nan)
-        med = np.zeros(len(b))
-        has = counts > 0
-        if has.any():
-            med[has] = np.nanmedian(vals[:, has], axis=0)
-        out.append(b[med <= cut])
-    return out
-
-
-def canonical_boxes(boxes: Boxes) -> Boxes:
-    """The same rectangles with ``l >= w``: where ``l < w`` the sides swap and yaw turns by 90°."""
-    if not len(boxes):
-        return boxes
-    bev = boxes.bev.astype(np.float64)
-    swap = bev[:, 2] < bev[:, 3]
-    if not swap.any():
-        return boxes
-    bev[swap, 2], bev[swap, 3] = bev[swap, 3], bev[swap, 2].copy()
-    bev[swap, 4] += np.pi / 2  # wrapped to [-pi, pi) by Boxes
-    return boxes.with_bev(bev)
-
-
-class EpochCheckpoint(Callback):
-    """Save the whole training state at the end of every training epoch, atomically, to one path.
-
-    ``trainer.fit(ckpt_path=path)`` then resumes a killed fit at the start of the next epoch.
-    """
-
-    def __init__(self, path: Path, on_saved: Callable[[int], None] | None = None) -> None:
-        super().__init__()
-        self.path = Path(path)
-        self.on_saved = on_saved
-
-    def on_train_epoch_end(self, trainer: Any, pl_module: Any) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        trainer.save_checkpoint(tmp)  # under DDP: rank 0 writes, every rank waits for it
-        if not trainer.is_global_zero:
-            return
-        os.replace(tmp, self.path)
-        if self.on_saved is not None:
-            self.on_saved(int(trainer.current_epoch))

@@ -1,0 +1,72 @@
+"""MODEST's persistence filter: drop pseudo-labels whose points are persistent background.
+
+MODEST (You et al. 2022) filters its self-training rounds' pseudo-labels by the persistence-point
+score of :mod:`oyster.labelers.pp_score`: a box whose points have a high median PP score covers
+something that is there in every traversal frame (a wall, a parked structure), not a mobile
+object. ``oyster selftrain``'s MODEST baseline (``persistence_filter: true``) applies it to the
+boxes of rounds >= 1.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from oyster.geometry import points_in_boxes
+from oyster.labelers.pp_score import PPScoreLabeler
+from oyster.structures import Boxes
+
+
+def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list[Boxes],
+                       labeler_params: Mapping[str, Any],
+                       threshold: float | None = None) -> list[Boxes]:
+    """MODEST's filter: drop boxes whose points are persistent (median PP score > threshold).
+
+    The PP scores are the ``pp_score`` labeler's (same window, radius and ground removal, from
+    ``labeler_params``); ``threshold`` defaults to its ``max_cluster_score`` (0.7), the same cut
+    that drops persistent clusters from its seed labels. Boxes without points are kept.
+
+    Args:
+        frames: ``(T,)`` frame indices of ``boxes`` (one ``Boxes`` per frame, ego frame).
+    """
+    accepted = inspect.signature(PPScoreLabeler).parameters
+    pp = PPScoreLabeler(**{k: v for k, v in labeler_params.items() if k in accepted})
+    cut = pp.max_cluster_score if threshold is None else float(threshold)
+    n = source.num_frames(log_id)
+    cache: dict[int, tuple[np.ndarray, Any, np.ndarray]] = {}
+
+    def prepared(i: int) -> tuple[np.ndarray, Any, np.ndarray]:
+        if i not in cache:
+            f = source.frame(log_id, i)
+            cache[i] = (*pp.non_ground(f), f.pose)
+            for old in [j for j in cache if j < i - pp.window]:
+                del cache[old]
+        return cache[i]
+
+    out = []
+    for i, b in tqdm(list(zip(frames.tolist(), boxes, strict=True)),
+                     desc=f"persistence filter {log_id}", unit="frame", leave=False):
+        if not len(b):
+            out.append(b)
+            continue
+        window = pp.window_indices(int(i), list(range(n)))
+        pts, _, pose = prepared(int(i))
+        context = [prepared(j) for j in window if j != i]
+        scores = pp.scores(pts, pose, context) if context else np.zeros(len(pts))
+        inside = points_in_boxes(pts[:, :2], b.bev)  # (M, B) bool (oyster.geometry)
+        counts = inside.sum(axis=0)
+        # Median of each box's point scores: NaN outside the box, nanmedian per column.
+        vals = np.where(inside, scores[:, None], np.nan)
+        med = np.zeros(len(b))
+        has = counts > 0
+        if has.any():
+            med[has] = np.nanmedian(vals[:, has], axis=0)
+        out.append(b[med <= cut])
+    return out
+
+
+__all__ = ["persistence_filter"]
