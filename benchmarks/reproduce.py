@@ -2,7 +2,7 @@
 
     python benchmarks/reproduce.py                  # configs/synthetic.yaml (hours on a CPU)
     python benchmarks/reproduce.py --quick          # a reduced world and schedule (minutes)
-    python benchmarks/reproduce.py --suites ablation --override trainer.max_epochs=4
+    python benchmarks/reproduce.py --suites ablation --trainer.max_epochs 4
 
 Runs ``oyster experiments --suite baselines`` and ``--suite ablation`` (resumable run directories
 under ``--out``; running the command again continues a killed run and only rewrites the report)
@@ -73,20 +73,24 @@ BUCKETS = {"all ranges": None, "0-40 m": (0.0, 40.0), "40-80 m": (40.0, 80.0)}
 
 # --quick: a reduced world and schedule that shows every row in minutes on a CPU. The numbers
 # are then a pipeline check, not a result.
-QUICK_OVERRIDES = (
-    "data.init_args.source.options.num_logs=4",
-    "data.init_args.source.options.frames_per_log=12",
-    "data.init_args.source.options.azimuth_step_deg=0.4",
-    "data.init_args.splits.train=[synth-000, synth-001, synth-002]",
-    "data.init_args.splits.val=[synth-003]",
-    "data.init_args.grid.bev_step=0.625",
-    "trainer.max_epochs=2",
-    "trainer.enable_progress_bar=false",
-    "selftrain.bev_pictures=1",
-)
+QUICK_CHANGES = {
+    "data.init_args.source.options.num_logs": 4,
+    "data.init_args.source.options.frames_per_log": 12,
+    "data.init_args.source.options.azimuth_step_deg": 0.4,
+    "data.init_args.splits.train": ["synth-000", "synth-001", "synth-002"],
+    "data.init_args.splits.val": ["synth-003"],
+    "data.init_args.grid.bev_step": 0.625,
+    "trainer.max_epochs": 2,
+    "trainer.enable_progress_bar": False,
+    "selftrain.bev_pictures": 1,
+}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The script's options; config values as ``oyster fit`` spells them (``--trainer.max_epochs
+    4``, ``--selftrain.q 4``) are collected in ``overrides``."""
+    from oyster.selftrain.config import split_overrides
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "configs" / "synthetic.yaml"))
     p.add_argument("--out", default=str(ROOT / "runs" / "reproduce"))
@@ -94,17 +98,21 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--suites", nargs="+", default=["baselines", "ablation"],
                    choices=["baselines", "ablation"])
     p.add_argument("--quick", action="store_true", help="reduced world and schedule (minutes)")
-    p.add_argument("--override", action="append", default=[],
-                   help="fit-config KEY=VALUE (dotted key, YAML value); repeatable")
-    return p.parse_args(argv)
+    own, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
+    args = p.parse_args(own)
+    args.overrides = overrides
+    return args
 
 
 def experiment_config(args: argparse.Namespace) -> dict[str, Any]:
-    from oyster.selftrain.cli import apply_overrides, load_experiment_config
+    from oyster.selftrain.cli import load_experiment_config
+    from oyster.selftrain.config import set_path
 
     cfg = load_experiment_config(args.config)
-    items = [*(QUICK_OVERRIDES if args.quick else ()), *args.override]
-    return apply_overrides(cfg, items)
+    if args.quick:
+        for key, value in QUICK_CHANGES.items():
+            set_path(cfg, key, value)
+    return cfg
 
 
 def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
@@ -119,7 +127,7 @@ def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, di
     results = {}
     for suite in args.suites:
         t0 = time.perf_counter()
-        rows = run_suite(suite, cfg, out / suite)
+        rows = run_suite(suite, cfg, out / suite, overrides=args.overrides)
         elapsed = time.perf_counter() - t0
         timing = out / suite / "wall_time.json"
         total = elapsed + (json.loads(timing.read_text())["wall_s"] if timing.is_file() else 0.0)
@@ -259,8 +267,8 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
     if args.quick:
         data += (" reduced by `--quick` (4 logs x 12 frames, 0.625 m voxels, 2 epochs per "
                  "round: a pipeline check, not a result)")
-    if args.override:
-        data += ", overrides " + ", ".join(f"`{o}`" for o in args.override)
+    if args.overrides:
+        data += ", overrides `" + " ".join(args.overrides) + "`"
     walls = ", ".join(f"{s} {r['wall_s'] / 60:.1f} min" for s, r in results.items())
     lines = [
         "# Results: the paper's tables on the synthetic default",

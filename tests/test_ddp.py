@@ -254,7 +254,7 @@ def test_ddp_selftrain_rank_zero_writes_the_run_every_rank_trains_and_predicts(t
     config = two_train_logs_config(tmp_path)
     run = tmp_path / "run"
     out = oyster("selftrain", "--config", str(config), "--rounds", "1", "--run_dir", str(run),
-                 "--set", "score_threshold=0", *DDP, cwd=tmp_path)
+                 "--selftrain.score_threshold", "0", *DDP, cwd=tmp_path)
     state = json.loads((run / "state.json").read_text())
     steps = ["round_0/seed", "round_0/refine", "round_0/fit", "round_0/predict", "round_0/eval",
              "round_1/refine", "round_1/fit", "round_1/predict", "round_1/eval", "round_2/eval"]
@@ -294,9 +294,8 @@ def test_sync_batchnorm_on_cpu_is_refused_with_a_message_naming_the_option():
 def test_ddp_experiments_rank_zero_writes_the_comparison(tmp_path):
     config = two_train_logs_config(tmp_path)
     out = oyster("experiments", "--suite", "baselines", "--config", str(config), "--out",
-                 str(tmp_path / "exp"), "--only", "DBSCAN + init-train", "--override",
-                 "trainer.strategy=ddp", "--override", "trainer.devices=2", "--override",
-                 "trainer.accelerator=cpu", cwd=tmp_path)
+                 str(tmp_path / "exp"), "--only", "DBSCAN + init-train", "--trainer.strategy",
+                 "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu", cwd=tmp_path)
     assert out.count("oyster experiments: run dbscan_st") == 1  # rank 0 speaks
     assert out.count("rows -> ") == 1
     state = json.loads((tmp_path / "exp" / "dbscan_st" / "state.json").read_text())

@@ -718,3 +718,23 @@ def test_cuda_inputs_and_states_equal_cpu():
     out = m.compute()
     assert all(v.device.type == "cuda" for v in out.values())
     assert_results_equal({k: float(v) for k, v in out.items()}, run(preds, targets), atol=1e-6)
+
+
+def test_region_none_counts_boxes_behind_the_ego():
+    """The default crops to the paper's 0-80 m forward region: a box behind the ego is dropped;
+    region=None keeps it (360° data)."""
+    gt = [{"boxes": np.array([[-10.0, 0.0, 4.0, 2.0, 0.0], [10.0, 0.0, 4.0, 2.0, 0.0]])}]
+    det = [{"boxes": np.array([[10.0, 0.0, 4.0, 2.0, 0.0]]), "scores": np.array([0.9])}]
+    assert float(IoURecall(thresholds=[0.5])(det, gt)["recall@iou0.5"]) == 1.0
+    assert float(IoURecall(thresholds=[0.5], region=None)(det, gt)["recall@iou0.5"]) == 0.5
+
+
+def test_plot_draws_the_precision_recall_curves():
+    metric = DetectionMetrics()
+    gt = [{"boxes": np.array([[10.0, 0.0, 4.0, 2.0, 0.0], [30.0, 5.0, 4.0, 2.0, 0.3]])}]
+    det = [{"boxes": np.array([[10.2, 0.0, 4.0, 2.0, 0.0], [50.0, 0.0, 4.0, 2.0, 0.0]]),
+            "scores": np.array([0.9, 0.8])}]
+    metric.update(det, gt)
+    fig = metric.plot(title="toy")
+    assert len(fig.axes) == 2  # one panel per criterion
+    assert all(len(ax.lines) == 3 for ax in fig.axes)  # one line per threshold

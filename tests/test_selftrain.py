@@ -231,7 +231,40 @@ def test_fit_accepts_a_config_with_a_selftrain_section(tmp_path):
     path = tmp_path / "with_selftrain.yaml"
     path.write_text(yaml.safe_dump(cfg))
     parsed = cli(["--config", str(path)], run=False)
-    assert parsed.config["selftrain"] == {"rounds": 1, "long_refine": "every"}
+    # One schema: the section is parsed, typed and completed with the settings' defaults.
+    section = parsed.config["selftrain"].as_dict()
+    assert section == {**SelfTrainSettings().to_dict(), "rounds": 1, "long_refine": "every"}
+
+
+def test_one_schema_rejects_a_mistyped_or_unknown_selftrain_key_at_parse_time(tmp_path, capsys):
+    import yaml
+
+    from oyster.config import load_config
+    from oyster.selftrain.config import resolve_config
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml")
+    with pytest.raises(ConfigError, match="selftrain.rounds"):
+        resolve_config(cfg, ["--selftrain.rounds", "two"])
+    with pytest.raises(ConfigError, match="selftrain.qq"):
+        resolve_config(cfg, ["--selftrain.qq", "4"])
+    with pytest.raises(ConfigError, match="trainer.max_epochz"):
+        resolve_config(cfg, ["--trainer.max_epochz", "4"])
+    fit, settings = resolve_config(cfg, ["--selftrain.q", "4", "--trainer.max_epochs", "3"])
+    assert settings.q == 4.0 and fit["trainer"]["max_epochs"] == 3
+    # A registered name that does not exist, or a parameter it does not take, is refused too,
+    # before any step runs.
+    with pytest.raises(ConfigError, match="not a registered tracker"):
+        resolve_config(cfg, ["--selftrain.tracker", "greedyy"])
+    with pytest.raises(ConfigError, match="unknown parameter.*'max_distanse'.*max_distance"):
+        resolve_config(cfg, ["--selftrain.tracker_params", "{max_distanse: 2}"])
+    # --print_config of any stage shows the section.
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    from oyster.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", str(path), "--print_config"])
+    assert "selftrain:" in capsys.readouterr().out
 
 
 def test_ablation_comparison_table_is_well_formed(tmp_path):
@@ -292,12 +325,8 @@ def test_regression_training_after_inference_mode_in_one_process():
 
 def test_builtin_default_is_configs_synthetic_yaml():
     from oyster.config import load_config
-    from oyster.selftrain.cli import BUILTIN_DEFAULT
-    from oyster.selftrain.config import resolve_config
-    from oyster.selftrain.state import changed_keys
+    from oyster.selftrain.cli import builtin_default
 
-    builtin, _ = resolve_config(BUILTIN_DEFAULT)
-    shipped, _ = resolve_config(load_config(
-        Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml"))
-    assert changed_keys(shipped, builtin) == [], (
-        "oyster.selftrain.cli.BUILTIN_DEFAULT must stay a copy of configs/synthetic.yaml")
+    # One file: the package's synthetic.yaml, which configs/synthetic.yaml links to.
+    shipped = load_config(Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml")
+    assert builtin_default() == shipped

@@ -25,7 +25,7 @@ SMOKE = str(REPO / "configs" / "smoke.yaml")
 
 def _args(run_dir: Path, rounds: int, *extra: str) -> list[str]:
     return ["selftrain", "--config", SMOKE, "--rounds", str(rounds), "--run_dir", str(run_dir),
-            "--set", "score_threshold=0.0", "--set", "bev_pictures=1", *extra]
+            "--selftrain.score_threshold", "0.0", "--selftrain.bev_pictures", "1", *extra]
 
 
 def _subprocess(args: list[str], **env: str) -> subprocess.Popen:
@@ -104,10 +104,10 @@ def test_sigkill_mid_fit_then_resume_gives_the_same_numbers(reference, tmp_path)
 
 
 def test_changed_config_is_refused_unless_forced(reference, capsys):
-    assert main(_args(reference, 1, "--set", "q=4")) == 1
+    assert main(_args(reference, 1, "--selftrain.q", "4")) == 1
     err = capsys.readouterr().err
     assert "changed key(s): selftrain.q" in err and "--force-new-round" in err
-    assert main(_args(reference, 1, "--set", "q=4", "--force-new-round")) == 0
+    assert main(_args(reference, 1, "--selftrain.q", "4", "--force-new-round")) == 0
     state = json.loads((reference / "state.json").read_text())
     assert state["config"]["selftrain"]["q"] == 4.0
     assert state["history"][-1]["changed"] == ["selftrain.q"]
@@ -151,7 +151,7 @@ def test_smoke_two_rounds_random_sigkill_resume(tmp_path):
 def test_experiments_command_writes_the_comparison_table(tmp_path):
     out = tmp_path / "baselines"
     assert main(["experiments", "--suite", "baselines", "--config", SMOKE, "--out", str(out),
-                 "--only", "[DBSCAN, DBSCAN + init-train]", "--set", "[bev_pictures=0]"]) == 0
+                 "--only", "[DBSCAN, DBSCAN + init-train]", "--selftrain.bev_pictures", "0"]) == 0
     md = (out / "comparison.md").read_text()
     assert "| DBSCAN | " in md and "| DBSCAN + init-train | " in md
     rows = (out / "comparison.csv").read_text().splitlines()

@@ -10,7 +10,7 @@ import time
 import pytest
 
 from oyster.errors import ConfigError
-from oyster.selftrain.cli import fit_style_overrides
+from oyster.selftrain.config import split_overrides
 from oyster.selftrain.ranks import (
     RankWaitError,
     StepFollower,
@@ -81,11 +81,10 @@ def test_follower_waits_for_the_state_file(tmp_path):
     assert follower.done("round_0/seed") is False
 
 
-def test_fit_style_overrides():
-    assert fit_style_overrides(["--trainer.strategy", "ddp", "--trainer.devices=2",
-                                "--data.init_args.batch_size", "4"]) == [
-        "trainer.strategy=ddp", "trainer.devices=2", "data.init_args.batch_size=4"]
-    with pytest.raises(ConfigError, match="unrecognised argument '--roundz'"):
-        fit_style_overrides(["--roundz", "3"])
-    with pytest.raises(ConfigError, match="--trainer.devices needs a value"):
-        fit_style_overrides(["--trainer.devices"])
+def test_config_overrides_are_split_from_the_commands_own_options():
+    own, over = split_overrides(["--run_dir", "r", "--trainer.strategy", "ddp",
+                                 "--trainer.devices=2", "--selftrain.q", "4", "--roundz", "3",
+                                 "--data.init_args.batch_size", "4", "--seed_everything", "7"])
+    assert own == ["--run_dir", "r", "--roundz", "3"]
+    assert over == ["--trainer.strategy", "ddp", "--trainer.devices=2", "--selftrain.q", "4",
+                    "--data.init_args.batch_size", "4", "--seed_everything", "7"]

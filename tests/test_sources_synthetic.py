@@ -153,7 +153,8 @@ def test_registered_and_built_from_spec():
     s = build_source({"name": "synthetic", "options": {"num_logs": 2, "frames_per_log": 3}})
     assert s.log_ids() == ["synth-000", "synth-001"]
     assert s.num_frames("synth-001") == 3
-    with pytest.raises(ConfigError, match="bad options"):
+    with pytest.raises(ConfigError, match=r"source 'synthetic': unknown parameter.*'num_log'.*"
+                                          r"Did you mean 'num_logs'"):
         build_source({"name": "synthetic", "options": {"num_log": 2}})
 
 

@@ -62,7 +62,7 @@ def _usage() -> str:
     lines = [
         f"oyster {__version__}: unsupervised LiDAR object detection (OYSTER)",
         "",
-        "usage: oyster [--version] [--help] SUBCOMMAND [options]",
+        "usage: oyster [--version] [--help] [--import MODULE ...] SUBCOMMAND [options]",
         "       oyster SUBCOMMAND --help   (the options of one subcommand)",
         "",
         "subcommands:",
@@ -79,26 +79,48 @@ def _usage() -> str:
 
 def run_tool(name: str, argv: Sequence[str]) -> Any:
     """Parse ``argv`` against the tool function's signature and call it."""
+    target, help_text = TOOL_COMMANDS[name]
+    return run_tool_function(_load(target), name, argv, help_text)
+
+
+def run_tool_function(func: Callable[..., Any], name: str, argv: Sequence[str],
+                      help_text: str = "") -> Any:
+    """Parse ``argv`` against ``func``'s signature (jsonargparse) and call it.
+
+    A function with an ``overrides`` parameter also takes config values spelt as ``oyster fit``
+    spells them (``--selftrain.q 4``, ``--trainer.devices 2``): those tokens are split off
+    (:func:`oyster.selftrain.config.split_overrides`) and passed as that list, for the one config
+    parser to check.
+    """
+    import inspect
+
     from jsonargparse import ArgumentParser
 
-    target, help_text = TOOL_COMMANDS[name]
-    func = _load(target)
+    argv = list(argv)
+    overrides: list[str] | None = None
+    if "overrides" in inspect.signature(func).parameters:
+        from oyster.selftrain.config import split_overrides
+
+        argv, overrides = split_overrides(argv)
     parser = ArgumentParser(
         prog=f"oyster {name}",
         description=(func.__doc__ or help_text).strip(),
         exit_on_error=True,
     )
-    parser.add_function_arguments(func, as_group=False)
+    parser.add_function_arguments(func, as_group=False, skip={"overrides"})
     cfg = parser.parse_args(_normalise_options(func, argv))
     kwargs = parser.instantiate(cfg).as_dict()
     kwargs.pop("__path__", None)
+    if overrides is not None:
+        kwargs["overrides"] = overrides
     return func(**kwargs)
 
 
 def _normalise_options(func: Callable[..., Any], argv: Sequence[str]) -> list[str]:
     """Rewrite switch-style booleans and repeated list items into jsonargparse's forms.
 
-    For a ``bool`` parameter ``long_refine``: ``--no-long-refine`` / ``--no_long_refine`` become
+    Dashes in a known option's name read as underscores (``--run-dir`` is ``--run_dir``). For a
+    ``bool`` parameter ``long_refine``: ``--no-long-refine`` / ``--no_long_refine`` become
     ``--long_refine false``, and a bare ``--long_refine`` (no value after it) becomes
     ``--long_refine true``. For a list parameter ``only``: ``--only A --only B`` becomes
     ``--only+ A --only+ B`` (a list), unless the value is already a YAML list (``--only '[A, B]'``).
@@ -120,6 +142,8 @@ def _normalise_options(func: Callable[..., Any], argv: Sequence[str]) -> list[st
             out += [f"--{name}"] + (["true"] if bare else [])
         elif name in lists and not bare and not nxt.lstrip().startswith("["):
             out.append(f"--{name}+")
+        elif name in hints:
+            out.append(f"--{name}")  # --run-dir is --run_dir
         else:
             out.append(arg)
     return out
@@ -134,6 +158,19 @@ def _is_list(hint: Any) -> bool:
     return any(typing.get_origin(a) is list for a in typing.get_args(hint))
 
 
+def _global_imports(argv: list[str]) -> list[str]:
+    """Import the modules of leading ``--import MODULE`` options (plug-in components register
+    themselves on import) and return the rest of ``argv``."""
+    from oyster.registry import import_modules
+
+    while argv and argv[0] == "--import":
+        if len(argv) < 2:
+            raise OysterError("--import needs a module name (e.g. --import mypkg.labelers)")
+        import_modules([argv[1]], "--import")
+        argv = argv[2:]
+    return argv
+
+
 def main(args: Sequence[str] | None = None) -> int:
     """Entry point of the ``oyster`` command; returns the process exit code."""
     argv = list(sys.argv[1:] if args is None else args)
@@ -143,6 +180,14 @@ def main(args: Sequence[str] | None = None) -> int:
     if argv[0] in ("-V", "--version"):
         print(f"oyster {__version__}")
         return 0
+    try:
+        argv = _global_imports(argv)
+    except OysterError as exc:
+        print(f"oyster: error: {exc}", file=sys.stderr)
+        return 1
+    if not argv:
+        print(_usage())
+        return 2
     name, rest = argv[0], argv[1:]
     try:
         if name in TRAINER_COMMANDS:

@@ -23,7 +23,11 @@ from oyster.groundtruth import EvaluatedGroundTruth
 
 
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
-    """The YAML file at ``path`` as a dict; errors name the file (and line for syntax errors)."""
+    """The YAML file at ``path`` as a dict; errors name the file (and line for syntax errors).
+
+    The modules listed under a top-level ``imports:`` key are imported (they register plug-in
+    components: labelers, trackers, refiners, sources).
+    """
     import yaml
 
     path = Path(path)
@@ -45,6 +49,15 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(cfg, dict):
         raise ConfigError(f"config file {str(path)!r}: the top level must be a mapping, "
                           f"got {type(cfg).__name__}")
+    imports = cfg.get("imports")
+    if imports is not None:
+        # Plug-in components register on import: every command reading this file sees them.
+        from oyster.registry import import_modules
+
+        if isinstance(imports, str) or not isinstance(imports, list):
+            raise ConfigError(f"config file {str(path)!r}: 'imports' must be a list of module "
+                              f"names, got {imports!r}")
+        import_modules(imports, f"config file {str(path)!r}, key 'imports'")
     return cfg
 
 

@@ -24,6 +24,7 @@ from oyster.data.datamodule import OysterDataModule
 from oyster.errors import OysterError
 from oyster.models.detector import DetectorModule, coerce_grid
 from oyster.models.prediction_writer import PredictionWriter
+from oyster.selftrain.settings import SelfTrainSettings
 
 STAGES = ("fit", "validate", "test", "predict")
 
@@ -46,10 +47,19 @@ class OysterCLI(LightningCLI):
             compute_fn=grid_channels,
         )
         parser.add_lightning_class_args(PredictionWriter, "prediction")
-        # `oyster selftrain` reads this same file: its loop settings sit under `selftrain:`, which
-        # these stages accept and ignore (oyster.selftrain.settings checks them).
-        parser.add_argument("--selftrain", type=dict[str, Any] | None, default=None,
-                            help="oyster selftrain settings (ignored by fit/validate/test/predict)")
+        # `oyster selftrain` reads this same file: its loop settings are the typed `selftrain:`
+        # section (SelfTrainSettings), parsed and checked here with the rest (unknown keys and
+        # wrong types are errors at parse time; --print_config shows it). fit/validate/test/
+        # predict ignore it.
+        parser.add_class_arguments(SelfTrainSettings, "selftrain", instantiate=False)
+        # Modules that register plug-in components (a labeler, tracker, refiner, source).
+        parser.add_argument("--imports", type=list[str] | None, default=None,
+                            help="modules to import first: they register plug-in components")
+
+    def before_instantiate_classes(self) -> None:
+        from oyster.registry import import_modules
+
+        import_modules(self.config.get("imports") or (), "config key 'imports'")
 
     def after_validate(self) -> None:
         print_metrics_table(self.trainer.callback_metrics, "val", self.model)
@@ -75,10 +85,6 @@ def print_metrics_table(metrics: dict[str, Any], stage: str, model: Any) -> None
 
 def cli(args: Sequence[str] | None = None, run: bool = True) -> OysterCLI:
     """Build (and by default run) the CLI on ``args`` = ``[stage, *options]``."""
-    # DetectorModule moves and densifies the batch itself (the data module's batch holds a frozen
-    # dataclass and Boxes); Lightning warns about that override on every run.
-    warnings.filterwarnings("ignore", message=".*You have overridden `(transfer_batch_to_device|"
-                            "on_after_batch_transfer)` in `LightningModule`.*")
     # `oyster fit ...` hands its own argv over as `args`, on purpose: not the mistake this warns of.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
     return OysterCLI(

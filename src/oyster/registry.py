@@ -22,7 +22,7 @@ from __future__ import annotations
 import difflib
 import threading
 import types
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
@@ -73,6 +73,26 @@ def load_plugins(group: str = PLUGIN_GROUP) -> list[str]:
             obj()
         loaded.append(ep.name)
     return loaded
+
+
+def import_modules(modules: Iterable[str], where: str = "--import") -> list[str]:
+    """Import each module of ``modules`` (their import registers plug-in components).
+
+    The way to use a component without packaging it: ``oyster --import mypkg.labelers label ...``
+    or a config's top-level ``imports: [mypkg.labelers]``. A module that fails to import raises a
+    ``ConfigError`` naming ``where`` and the module.
+    """
+    import importlib
+
+    done = []
+    for name in modules:
+        try:
+            importlib.import_module(str(name))
+        except Exception as exc:  # noqa: BLE001 - re-raised with context
+            raise ConfigError(f"{where}: cannot import module {name!r} "
+                              f"({type(exc).__name__}: {exc})") from exc
+        done.append(str(name))
+    return done
 
 
 class Registry:
@@ -211,6 +231,7 @@ __all__ = [
     "REFINERS",
     "DETECTORS",
     "check_arguments",
+    "import_modules",
     "load_plugins",
     "PLUGIN_GROUP",
 ]

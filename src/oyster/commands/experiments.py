@@ -11,16 +11,18 @@ def experiments(
     out: str = "runs/experiments",
     only: list[str] | None = None,
     preset: str | None = None,
-    set: list[str] | None = None,  # noqa: A002 - the option is --set, as in oyster selftrain
-    override: list[str] | None = None,
     force_new_round: bool = False,
+    overrides: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the ablation or baseline suite and write OUT/comparison.md, .csv and a recall plot.
 
     ``--suite ablation``: M1-M6 (initial training range 80 vs 40 m, ray dropping, short-tracklet
     filtering, two more self-training rounds, long-tracklet refinement). ``--suite baselines``:
     DBSCAN, DBSCAN + init-train, DBSCAN + self-train, PP score, PP score + init-train, MODEST (one
-    traversal) and OYSTER. Each run lives in OUT/RUN and resumes like ``oyster selftrain``.
+    traversal) and OYSTER. Each run lives in OUT/RUN and resumes like ``oyster selftrain``. Config
+    values are options as in ``oyster selftrain`` and ``oyster fit``: ``--selftrain.q 4`` sets a
+    base setting of every run (a run's own settings, e.g. the DBSCAN row's ``rounds: 0``, still
+    win), ``--trainer.max_epochs 4`` a fit-config value.
 
     Args:
         suite: ablation or baselines.
@@ -30,21 +32,16 @@ def experiments(
         only: rows (e.g. "DBSCAN + init-train") or runs (e.g. dbscan_st) to run; default all.
             Runs are cut to the last round their rows need.
         preset: base selftrain schedule (pandaset, av2, synthetic).
-        set: base selftrain settings KEY=VALUE (YAML values).
-        override: fit-config values KEY=VALUE by dotted key (e.g. trainer.max_epochs=4).
         force_new_round: accept changed configs of existing runs.
+        overrides: the --SECTION.KEY VALUE options (collected from the command line).
     """
-    import argparse
-
     from oyster.lightning_cli import close_process_group
-    from oyster.selftrain.cli import apply_overrides, load_experiment_config, settings_overrides
+    from oyster.selftrain.cli import load_experiment_config, with_preset
     from oyster.selftrain.experiments import run_suite
 
-    cfg = apply_overrides(load_experiment_config(config), list(override or []))
-    ns = argparse.Namespace(preset=preset, set=list(set or []), rounds=None, labeler=None,
-                            init=None, long_refine=None)
+    cfg = with_preset(load_experiment_config(config), preset)
     try:
-        rows = run_suite(suite, cfg, out, only=only, settings=settings_overrides(ns),
+        rows = run_suite(suite, cfg, out, only=only, overrides=list(overrides or []),
                          force_new_round=force_new_round)
     finally:
         close_process_group()

@@ -1,4 +1,5 @@
-"""What a seed labeler is: the :class:`Labeler` protocol, and labelling one log with any of them.
+"""Labelling one log with any seed labeler (the protocols are :class:`oyster.protocols.Labeler`
+and :class:`oyster.protocols.LogLabeler`).
 
 A labeler turns one frame into boxes. One that needs neighbouring frames (PP-score) also has
 ``label_log``, which labels a whole log at once. Every command that labels (``oyster label``,
@@ -15,33 +16,14 @@ labeler registered in :data:`oyster.registry.LABELERS` works in all of them alik
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Protocol, runtime_checkable
+from typing import TYPE_CHECKING
 
 from oyster.errors import DataError
-from oyster.structures import Boxes, Frame
+from oyster.protocols import Labeler, LogLabeler
+from oyster.structures import Boxes
 
 if TYPE_CHECKING:
     from oyster.data.sources.base import Source
-
-
-@runtime_checkable
-class Labeler(Protocol):
-    """Seed boxes for one frame: ``labeler(frame) -> Boxes`` (ego frame, ``score`` optional)."""
-
-    def __call__(self, frame: Frame) -> Boxes: ...
-
-
-@runtime_checkable
-class LogLabeler(Labeler, Protocol):
-    """A labeler that needs several frames: ``label_log`` labels a whole log at once.
-
-    ``label_log(source, log_id, progress)`` returns one ``Boxes`` per frame of the log, in time
-    order; ``progress`` asks for a progress bar (it may be ignored).
-    """
-
-    def label_log(self, source: Source, log_id: str,
-                  progress: bool = False) -> Sequence[Boxes]: ...
 
 
 def label_log(labeler: Labeler, source: Source, log_id: str,

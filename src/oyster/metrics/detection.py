@@ -60,7 +60,9 @@ class MatchedDetectionMetric(Metric):
         thresholds: ``{"iou": (...), "dtc": (...)}``, the criteria this metric evaluates.
         max_detections: per-frame detection budget (the highest scoring after the region crop).
         region: evaluation region, an :class:`oyster.Region` or ``(x_min, x_max, y_min, y_max)``;
-            boxes belong to it by centre. Detections outside are dropped *before* the budget.
+            boxes belong to it by centre. **Default: the paper's x 0-80 m forward, y ±40 m**:
+            boxes behind the ego or farther out, detections and ground truth alike, are dropped
+            (detections *before* the budget). ``None`` crops nothing (360° data, nuScenes).
         buckets: range buckets ``((lo, hi), ...)`` on the longitudinal x of the box centre (metres),
             reported separately, or None. Bucket ``[lo, hi)``, the last one closed.
         interpolation: ``"all"`` (every recall point) or ``"101"`` (COCO) for AP.
@@ -76,7 +78,7 @@ class MatchedDetectionMetric(Metric):
         self,
         thresholds: Mapping[str, Sequence[float]],
         max_detections: int = 100,
-        region: Region | Sequence[float] = FULL_RANGE,
+        region: Region | Sequence[float] | None = FULL_RANGE,
         buckets: Sequence[Sequence[float]] | None = DEFAULT_BUCKETS,
         interpolation: F.Interpolation = "all",
         **kwargs: Any,
@@ -91,7 +93,7 @@ class MatchedDetectionMetric(Metric):
             raise ConfigError(f"max_detections must be a positive int, got {max_detections!r}")
         self.max_detections = max_detections
         try:
-            self.region = Region.coerce(region)
+            self.region = None if region is None else Region.coerce(region)
         except (DataError, TypeError, ValueError) as err:
             raise ConfigError(f"region: {err}") from err
         self.buckets = _check_buckets(buckets)
@@ -161,6 +163,17 @@ class MatchedDetectionMetric(Metric):
             bucket = _cat(getattr(self, f"{criterion}_bucket"), (0, size), torch.int8, self.device)
         return scores, outcome, bucket
 
+    def plot(self, bucket: tuple[float, float] | None = None, title: str | None = None) -> Any:
+        """Precision/recall curves of every criterion and threshold, as a matplotlib ``Figure``
+        (one panel per criterion; :func:`oyster.metrics.report.pr_curves_figure`).
+
+        Call after ``update`` (under DDP, on the synced state). ``bucket``: one of ``buckets``
+        for that range's curves. Save with ``fig.savefig(path)`` or ``oyster.viz.save_figure``.
+        """
+        from oyster.metrics.report import pr_curves, pr_curves_figure
+
+        return pr_curves_figure(pr_curves(self, bucket), title=title)
+
     def compute(self) -> dict[str, Tensor]:
         """``{"ap@iou0.5": tensor, "ap@iou0.5/0-40m": tensor, "recall@dtc1": ..., ...}``.
 
@@ -199,6 +212,9 @@ class MatchedDetectionMetric(Metric):
 class DetectionMetrics(MatchedDetectionMetric):
     """AP and recall under both criteria, from one matching pass per frame.
 
+    By default only boxes centred in x 0-80 m forward, y ±40 m count (the paper's region);
+    ``region=None`` for no crop.
+
     ``compute()`` returns ``ap@iou{t}``, ``recall@iou{t}``, ``ap@dtc{t}``, ``recall@dtc{t}`` for
     every threshold, each also per range bucket (``.../0-40m``).
 
@@ -213,7 +229,7 @@ class DetectionMetrics(MatchedDetectionMetric):
         iou_thresholds: Sequence[float] = DEFAULT_IOU_THRESHOLDS,
         dtc_thresholds: Sequence[float] = DEFAULT_DTC_THRESHOLDS,
         max_detections: int = 100,
-        region: Region | Sequence[float] = FULL_RANGE,
+        region: Region | Sequence[float] | None = FULL_RANGE,
         buckets: Sequence[Sequence[float]] | None = DEFAULT_BUCKETS,
         interpolation: F.Interpolation = "all",
         **kwargs: Any,
@@ -236,7 +252,7 @@ class _SingleCriterionMetric(MatchedDetectionMetric):
         self,
         thresholds: Sequence[float] | None = None,
         max_detections: int = 100,
-        region: Region | Sequence[float] = FULL_RANGE,
+        region: Region | Sequence[float] | None = FULL_RANGE,
         buckets: Sequence[Sequence[float]] | None = DEFAULT_BUCKETS,
         interpolation: F.Interpolation = "all",
         **kwargs: Any,
@@ -250,6 +266,9 @@ class _SingleCriterionMetric(MatchedDetectionMetric):
 class IoUAveragePrecision(_SingleCriterionMetric):
     """AP with IoU matching; keys ``ap@iou{t}`` (+ per bucket).
 
+    Only boxes centred in x 0-80 m forward, y ±40 m count by default (the paper's region);
+    ``region=None`` for no crop.
+
     Args as :class:`MatchedDetectionMetric`; ``thresholds`` default (0.3, 0.5, 0.7).
     """
 
@@ -259,7 +278,10 @@ class IoUAveragePrecision(_SingleCriterionMetric):
 
 
 class IoURecall(_SingleCriterionMetric):
-    """Recall within the budget with IoU matching; keys ``recall@iou{t}`` (+ per bucket)."""
+    """Recall within the budget with IoU matching; keys ``recall@iou{t}`` (+ per bucket).
+
+    Only boxes centred in x 0-80 m forward, y ±40 m count by default (the paper's region);
+    ``region=None`` for no crop."""
 
     criterion = "iou"
     default_thresholds = DEFAULT_IOU_THRESHOLDS
@@ -268,7 +290,10 @@ class IoURecall(_SingleCriterionMetric):
 
 class DTCAveragePrecision(_SingleCriterionMetric):
     """AP with ΔDTC matching; keys ``ap@dtc{t}`` (+ per bucket), ``thresholds`` in metres, default
-    (1.5, 1.0, 0.5)."""
+    (1.5, 1.0, 0.5).
+
+    Only boxes centred in x 0-80 m forward, y ±40 m count by default (the paper's region);
+    ``region=None`` for no crop."""
 
     criterion = "dtc"
     default_thresholds = DEFAULT_DTC_THRESHOLDS
@@ -276,7 +301,10 @@ class DTCAveragePrecision(_SingleCriterionMetric):
 
 
 class DTCRecall(_SingleCriterionMetric):
-    """Recall within the budget with ΔDTC matching; keys ``recall@dtc{t}`` (+ per bucket)."""
+    """Recall within the budget with ΔDTC matching; keys ``recall@dtc{t}`` (+ per bucket).
+
+    Only boxes centred in x 0-80 m forward, y ±40 m count by default (the paper's region);
+    ``region=None`` for no crop."""
 
     criterion = "dtc"
     default_thresholds = DEFAULT_DTC_THRESHOLDS

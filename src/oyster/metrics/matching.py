@@ -37,8 +37,17 @@ Buckets = tuple[tuple[float, float], ...]
 FrameInput = tuple[np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]
 
 
+def in_region(region: Region | None, xy: np.ndarray) -> np.ndarray:
+    """``xy.shape[:-1]`` bool: which BEV positions ``(..., 2)`` lie in ``region`` (None: all)."""
+    xy = np.asarray(xy)
+    if region is None:
+        return np.ones(xy.shape[:-1], dtype=bool)
+    return region.contains(xy.reshape(-1, 2)).reshape(xy.shape[:-1])
+
+
 def select_detections(
-    centers: np.ndarray, scores: np.ndarray, valid: np.ndarray, region: Region, max_detections: int
+    centers: np.ndarray, scores: np.ndarray, valid: np.ndarray, region: Region | None,
+    max_detections: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which detections enter the evaluation, per frame, in descending score order.
 
@@ -49,7 +58,7 @@ def select_detections(
         centers: ``(F, N, 2)`` float BEV centres ``[x, y]`` in metres.
         scores: ``(F, N)`` float confidences.
         valid: ``(F, N)`` bool, False for padding.
-        region: evaluation region (membership by centre, bounds inclusive).
+        region: evaluation region (membership by centre, bounds inclusive); None: no crop.
         max_detections: the per-frame budget.
 
     Returns:
@@ -57,7 +66,7 @@ def select_detections(
         frame has fewer than ``K`` detections), ``K = min(N, max_detections)``.
     """
     f, n = scores.shape
-    ok = valid & region.contains(centers.reshape(-1, 2)).reshape(f, n)
+    ok = valid & in_region(region, centers.reshape(f, n, 2))
     # A stable sort of the negated scores keeps equal scores in input order; +inf sorts the dropped
     # ones last.
     key = np.where(ok, -scores.astype(np.float64), np.inf)
@@ -210,7 +219,7 @@ def match_frames(
     frames: Sequence[FrameInput],
     *,
     thresholds: dict[str, Sequence[float]],
-    region: Region,
+    region: Region | None,
     max_detections: int,
     buckets: Buckets = (),
 ) -> FrameRecords:
@@ -226,7 +235,7 @@ def match_frames(
         frames: per frame ``(det_bev (N, 5) float32, det_scores (N,) float32, gt_bev (M, 5) float32,
             gt_ignore (M,) bool or None)``; boxes ``[x, y, l, w, yaw]`` in the ego frame (m, rad).
         thresholds: ``{"iou": (...), "dtc": (...)}``; either key may be absent.
-        region: evaluation region; boxes belong to it by centre.
+        region: evaluation region; boxes belong to it by centre (None: every box).
         max_detections: per-frame budget, applied after the region crop.
         buckets: range buckets on the longitudinal x of the box centre, metres.
 
@@ -254,7 +263,7 @@ def match_frames(
 def _match_chunk(
     frames: Sequence[FrameInput],
     thresholds: dict[str, Sequence[float]],
-    region: Region,
+    region: Region | None,
     max_detections: int,
     buckets: Buckets,
 ) -> FrameRecords:
@@ -270,7 +279,7 @@ def _match_chunk(
     det = np.take_along_axis(det_raw, order[..., None], axis=1)  # (F, D, 5), descending score
     scores = np.take_along_axis(score_raw, order, axis=1)
     n_gt = gt.shape[1]
-    gt_in = gt_valid & region.contains(gt[..., :2].reshape(-1, 2)).reshape(n_frames, n_gt)
+    gt_in = gt_valid & in_region(region, gt[..., :2].reshape(n_frames, n_gt, 2))
     counted = gt_in & ~ignore
 
     gt_bucket = assign_buckets(gt[..., 0], buckets)

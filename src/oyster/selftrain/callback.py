@@ -8,8 +8,9 @@
 
 The driver (``oyster selftrain``, :meth:`SelfTrainingLoop.run`) is the core: a fresh Trainer per
 stage, every step resumable, DDP-aware. This adapter runs the same steps (the loop's seed and
-refine steps from :mod:`oyster.selftrain.steps`, its settings and its run-directory layout: ``round_k/labels``, ``round_k/targets``)
-from a user's own Trainer, for code that already owns its training loop:
+refine steps, :mod:`oyster.selftrain.steps`; its settings and its run-directory layout:
+``round_k/labels``, ``round_k/targets``) from a user's own Trainer, for code that already owns
+its training loop:
 
 * ``setup`` (fit): the seed labels and round 0's targets (tracked and filtered), and the
   near-range training region of round 0;

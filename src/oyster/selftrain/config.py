@@ -9,8 +9,9 @@ data module and a fresh Trainer of one step from a resolved (and per-step edited
 
 from __future__ import annotations
 
+import argparse
 import copy
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from oyster.errors import ConfigError
@@ -22,7 +23,8 @@ def _cli_kwargs() -> dict[str, Any]:
     from oyster.models.detector import DetectorModule
 
     # The same construction as oyster.lightning_cli.cli (so `selftrain` reads `fit`'s config),
-    # without the config-saving callback: the run directory keeps the one config.yaml.
+    # without the config-saving callback: the run directory keeps the one config.yaml. Parse
+    # errors raise (ArgumentError) instead of printing the usage and exiting.
     return dict(
         model_class=DetectorModule,
         datamodule_class=OysterDataModule,
@@ -32,11 +34,11 @@ def _cli_kwargs() -> dict[str, Any]:
         auto_configure_optimizers=False,
         trainer_defaults={"accelerator": "auto"},
         save_config_callback=None,
-        parser_kwargs={"parser_mode": "yaml"},
+        parser_kwargs={"parser_mode": "yaml", "exit_on_error": False},
     )
 
 
-def _quiet_cli(cls: type, args: Mapping[str, Any]) -> Any:
+def _quiet_cli(cls: type, args: Mapping[str, Any] | Sequence[str]) -> Any:
     import warnings
 
     with warnings.catch_warnings():
@@ -45,10 +47,12 @@ def _quiet_cli(cls: type, args: Mapping[str, Any]) -> Any:
         warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter.*")
         warnings.filterwarnings("ignore", message=".*You have overridden `(transfer_batch_to_"
                                 "device|on_after_batch_transfer)`.*")
-        return cls(args=dict(args), **_cli_kwargs())
+        return cls(args=dict(args) if isinstance(args, Mapping) else list(args), **_cli_kwargs())
 
 
-def parse_only_cli(args: Mapping[str, Any]) -> Any:
+def parse_only_cli(args: Mapping[str, Any] | Sequence[str]) -> Any:
+    """The LightningCLI of ``oyster fit`` parsed on ``args`` (a config mapping or an argv list),
+    every default resolved, nothing built."""
     from oyster.lightning_cli import OysterCLI
 
     class _ParseOnly(OysterCLI):
@@ -59,39 +63,96 @@ def parse_only_cli(args: Mapping[str, Any]) -> Any:
 
 
 def instantiate_cli(args: Mapping[str, Any]) -> Any:
+    """Model, data module and a fresh Trainer built from a resolved fit config mapping."""
     from oyster.lightning_cli import OysterCLI
 
     return _quiet_cli(OysterCLI, args)
 
 
-def resolve_config(config: Mapping[str, Any]) -> tuple[dict[str, Any], SelfTrainSettings]:
+#: Config sections that command-line overrides may name: ``--selftrain.rounds 3``,
+#: ``--trainer.devices 2``, ``--data.init_args.frame_stride 2`` (``oyster fit``'s syntax).
+CONFIG_SECTIONS: tuple[str, ...] = ("selftrain", "trainer", "model", "data", "prediction",
+                                    "seed_everything", "imports")
+
+
+def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split ``argv`` into the command's own options and the config overrides.
+
+    A config override is a ``--SECTION.KEY VALUE`` (or ``--SECTION.KEY=VALUE``) token pair whose
+    section is one of :data:`CONFIG_SECTIONS` (``--seed_everything N`` too); everything else is
+    the command's.
+    """
+    own: list[str] = []
+    overrides: list[str] = []
+    items = list(argv)
+    i = 0
+    while i < len(items):
+        tok = str(items[i])
+        key = tok[2:].split("=", 1)[0] if tok.startswith("--") else ""
+        if key and key.split(".")[0] in CONFIG_SECTIONS:
+            overrides.append(tok)
+            if "=" not in tok and i + 1 < len(items) and not str(items[i + 1]).startswith("--"):
+                overrides.append(str(items[i + 1]))
+                i += 1
+        else:
+            own.append(tok)
+        i += 1
+    return own, overrides
+
+
+def resolve_config(config: Mapping[str, Any], overrides: Sequence[str] = ()
+                   ) -> tuple[dict[str, Any], SelfTrainSettings]:
     """The fully resolved fit config (every default filled in) and the ``selftrain`` settings.
 
     ``config`` is a LightningCLI config mapping (``model``, ``data``, ``trainer``,
-    ``seed_everything``) with an optional top-level ``selftrain`` mapping. The labeler's
-    parameters follow :func:`~oyster.selftrain.settings.labeler_params_for` (the preset of the
-    data source's name, e.g. AV2's ground percentile 30, under the section's
-    ``labeler_params``), as ``oyster label`` does.
+    ``seed_everything``) with an optional top-level ``selftrain`` section; ``overrides`` are
+    ``oyster fit``-style options applied on top (``["--selftrain.q", "4", "--trainer.devices",
+    "2"]``). One parser checks everything: an unknown key or a wrongly typed value anywhere is a
+    ``ConfigError`` naming the key, and so is an unregistered labeler, tracker or refiner or a
+    parameter it does not take. The labeler's parameters follow
+    :func:`~oyster.selftrain.settings.labeler_params_for` (the preset of the data source's name,
+    e.g. AV2's ground percentile 30, under the section's ``labeler_params``), as ``oyster label``
+    does.
     """
     import yaml
 
     from oyster.selftrain.settings import labeler_params_for
 
     cfg = copy.deepcopy(dict(config))
-    settings = coerce_settings(cfg.pop("selftrain", None))
+    coerce_settings(cfg.get("selftrain"))  # the section as written: key names and value kinds
     try:
-        parsed = parse_only_cli(cfg)
-    except SystemExit as exc:  # jsonargparse reports config errors by exiting
-        raise ConfigError(f"selftrain: invalid fit config (the parser's message is above; exit "
-                          f"status {exc.code})") from None
+        parsed = parse_only_cli(["--config", yaml.safe_dump(cfg), *overrides])
+    except SystemExit as exc:  # --help, or an error jsonargparse still reports by exiting
+        raise ConfigError(f"selftrain: invalid config (exit status {exc.code})") from None
+    except argparse.ArgumentError as exc:  # what jsonargparse raises for a bad key or value
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        raise ConfigError(f"selftrain: {' '.join(lines[:2]) or type(exc).__name__}") from None
     fit = yaml.safe_load(parsed.parser.dump(parsed.config))
+    settings = coerce_settings(fit.pop("selftrain", None))
+    if fit.get("imports") is None:
+        fit.pop("imports", None)
     if not isinstance(fit.get("seed_everything"), int) or isinstance(fit["seed_everything"], bool):
         # Reproducible resumption needs a fixed run seed.
         fit["seed_everything"] = 0
     params = labeler_params_for({**fit, "selftrain": settings.to_dict()}, settings.labeler)
     if params != settings.labeler_params:
         settings = settings.replace(labeler_params=params)
+    check_components(settings)
     return fit, settings
+
+
+def check_components(settings: SelfTrainSettings) -> None:
+    """Every component the settings name is registered and takes the parameters given (before
+    any work starts: a misspelt tracker must not fail after the seed step)."""
+    from oyster.registry import LABELERS, REFINERS, TRACKERS, check_arguments
+
+    check_arguments(LABELERS.get(settings.labeler), dict(settings.labeler_params),
+                    f"selftrain.labeler {settings.labeler!r}")
+    check_arguments(TRACKERS.get(settings.tracker), dict(settings.tracker_params),
+                    f"selftrain.tracker {settings.tracker!r}")
+    for i, item in enumerate(settings.refiners):
+        check_arguments(REFINERS.get(item["name"]), dict(item.get("params") or {}),
+                        f"selftrain.refiners[{i}] {item['name']!r}")
 
 
 def full_config(fit: Mapping[str, Any], settings: SelfTrainSettings) -> dict[str, Any]:
@@ -119,5 +180,5 @@ def get_path(cfg: Mapping[str, Any], dotted: str, default: Any = None) -> Any:
     return node
 
 
-__all__ = ["full_config", "get_path", "instantiate_cli", "parse_only_cli", "resolve_config",
-           "set_path"]
+__all__ = ["CONFIG_SECTIONS", "check_components", "full_config", "get_path", "instantiate_cli",
+           "parse_only_cli", "resolve_config", "set_path", "split_overrides"]

@@ -57,27 +57,32 @@ def run_suite(
     only: Sequence[str] | None = None,
     settings: Mapping[str, Any] | None = None,
     force_new_round: bool = False,
+    overrides: Sequence[str] = (),
 ) -> list[dict[str, Any]]:
     """Run (or resume) every run of ``suite`` under ``out`` and write the comparison table.
 
     Args:
         config: the fit config mapping (with an optional ``selftrain`` section: the base settings
             every run starts from, e.g. the dataset's schedule for the OYSTER row).
-        settings: overrides of the base settings (a preset, ``--set`` values).
+        settings: more base settings over the config's section (a mapping of its keys).
+        overrides: ``oyster fit``-style options (``--selftrain.q 4``, ``--trainer.max_epochs 4``)
+            over both; each run's own settings still win.
     Returns:
         the table rows ``{"name", "run", "round", "metrics", ...cells}``.
     """
+    from oyster.selftrain.config import resolve_config
     from oyster.selftrain.loop import SelfTrainingLoop
-    from oyster.selftrain.settings import coerce_settings
 
     out = Path(out)
-    base = dict(config.get("selftrain") or {})
-    base.update(settings or {})
-    base_settings = coerce_settings(base)
+    cfg0 = copy.deepcopy(dict(config))
+    cfg0["selftrain"] = {**dict(config.get("selftrain") or {}), **dict(settings or {})}
+    # The base config and settings, every override applied and checked once.
+    fit, base_settings = resolve_config(cfg0, overrides)
+    base = base_settings.to_dict()
     runs, rows = plan(suite, only, base_settings.rounds)
     lead = True
     for run in runs:
-        cfg = copy.deepcopy(dict(config))
+        cfg = copy.deepcopy(fit)
         cfg["selftrain"] = {**base, **run.settings}
         loop = SelfTrainingLoop(cfg, out / run.name, force_new_round=force_new_round)
         lead = loop.process_rank().is_zero

@@ -33,7 +33,7 @@ import copy
 import os
 import signal
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +75,8 @@ class SelfTrainingLoop:
             incomplete step on.
         hook: called with each checkpoint label (``"round_1/fit/epoch_0"``, ``"round_0/seed"``…)
             once that point is durable; tests raise from it to simulate a crash.
+        overrides: ``oyster fit``-style options on top of the config (``["--selftrain.q", "4",
+            "--trainer.devices", "2"]``), checked by the same parser.
     """
 
     def __init__(
@@ -84,6 +86,7 @@ class SelfTrainingLoop:
         settings: SelfTrainSettings | Mapping[str, Any] | None = None,
         force_new_round: bool = False,
         hook: Hook | None = None,
+        overrides: Sequence[str] = (),
     ) -> None:
         base = copy.deepcopy(dict(config))
         if settings is not None:
@@ -96,7 +99,7 @@ class SelfTrainingLoop:
                 extra["labeler_params"] = {**own, **more}
             section.update(extra)
             base["selftrain"] = section
-        self.fit_config, self.settings = resolve_config(base)
+        self.fit_config, self.settings = resolve_config(base, overrides)
         self.config = full_config(self.fit_config, self.settings)
         self.run_dir = RunDir(run_dir)
         self.force_new_round = force_new_round
@@ -289,8 +292,9 @@ class SelfTrainingLoop:
         return steps.RefineOptions(
             canonical=s.canonical_boxes, persistence=s.persistence_filter and k >= 1,
             labeler_params=dict(s.labeler_params), persistence_threshold=s.persistence_threshold,
-            tracking=s.tracking, tracker=s.tracker, short_filter=s.short_filter,
-            long_refine=s.refine_long(k), q=s.q, percentile=s.percentile)
+            tracking=s.tracking, tracker=s.tracker, tracker_params=dict(s.tracker_params),
+            short_filter=s.short_filter, long_refine=s.refine_long(k), q=s.q,
+            percentile=s.percentile, refiners=list(s.refiners))
 
     def refine_step(self, k: int) -> None:
         """``round_k/refine``: ``round_k/labels`` → ``round_k/targets``."""

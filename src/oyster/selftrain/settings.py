@@ -13,6 +13,7 @@ result uses ``rounds=3`` with long-tracklet refinement only in the last round; A
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 from collections.abc import Mapping
@@ -47,7 +48,12 @@ class SelfTrainSettings:
             paper's schedules; the seed boxes are clustering boxes).
         q: temporal consistency threshold (6).
         percentile: size percentile r of long-tracklet refinement (100 PandaSet, 95 AV2).
-        tracker: registered tracker (``greedy``, the paper's).
+        tracker: registered tracker (``TRACKERS``: ``greedy``, the paper's, or ``hungarian``).
+        tracker_params: keyword arguments of the tracker (its defaults, the paper's, when empty).
+        refiners: more registered refiners (``REFINERS``) run after the short-tracklet filter
+            and the long-tracklet refinement, in order, each ``{name: NAME, params: {...}}``:
+            a refiner takes one log's ``Boxes`` per frame (with ``track_id`` and
+            ``consistency``) and returns them (:class:`oyster.protocols.Refiner`).
         score_threshold: detector outputs scoring at least this become the next round's labels
             (0.4, after NMS).
         canonical_boxes: before tracking, write every box with ``l >= w`` (swap the sides and
@@ -77,6 +83,8 @@ class SelfTrainSettings:
     q: float = 6.0
     percentile: float = 100.0
     tracker: str = "greedy"
+    tracker_params: dict[str, Any] = field(default_factory=dict)
+    refiners: list[dict[str, Any]] = field(default_factory=list)
     score_threshold: float = 0.4
     canonical_boxes: bool = False
     init: InitMode = "finetune"
@@ -101,6 +109,12 @@ class SelfTrainSettings:
                               f"{self.initial_range}")
         if not 0.0 <= self.percentile <= 100.0:
             raise ConfigError(f"selftrain.percentile must be in [0, 100], got {self.percentile}")
+        for i, item in enumerate(self.refiners):
+            if (not isinstance(item, Mapping) or not isinstance(item.get("name"), str)
+                    or set(item) - {"name", "params"}
+                    or not isinstance(item.get("params", {}), Mapping)):
+                raise ConfigError(f"selftrain.refiners[{i}] must be {{name: REFINER, params: "
+                                  f"{{...}}}}, got {item!r}")
 
     # -- schedule ------------------------------------------------------------------------------
     def refine_long(self, round_index: int) -> bool:
@@ -121,56 +135,53 @@ _FIELDS = {f.name: f for f in dataclasses.fields(SelfTrainSettings)}
 
 def coerce_settings(value: SelfTrainSettings | Mapping[str, Any] | None,
                     where: str = "selftrain") -> SelfTrainSettings:
-    """Settings from a mapping (unknown keys and wrong types raise ``ConfigError``)."""
+    """Settings from a mapping, checked by the same jsonargparse schema as the config file's
+    ``selftrain:`` section: unknown keys and wrong types raise ``ConfigError`` naming the key."""
     if value is None:
         return SelfTrainSettings()
     if isinstance(value, SelfTrainSettings):
         return value
     if not isinstance(value, Mapping):
         raise ConfigError(f"config key {where!r} must be a mapping, got {value!r}")
+    _check_keys_and_strings(value, where)
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(SelfTrainSettings, where, instantiate=False)
+    try:
+        ns = parser.parse_object({where: dict(value)})
+    except argparse.ArgumentError as exc:  # what jsonargparse raises for a bad key or value
+        raise ConfigError(f"config key {where!r}: {_first_line(exc)}") from None
+    return SelfTrainSettings(**ns[where].as_dict())
+
+
+def _check_keys_and_strings(value: Mapping[str, Any], where: str) -> None:
+    """What the schema's parser lets through but a config mapping should not have: an unknown key
+    (named with the closest known one) and a string where the setting is a number or a bool (a
+    quoted ``rounds: "3"`` in YAML; on the command line every value is text, so this applies to
+    mappings only)."""
+    import difflib
+    import typing
+
     unknown = sorted(set(value) - set(_FIELDS))
     if unknown:
-        import difflib
-
         hints = [f"{k!r} (did you mean {c[0]!r}?)" if (c := difflib.get_close_matches(
             k, list(_FIELDS), n=1)) else repr(k) for k in unknown]
         raise ConfigError(f"config key {where!r}: unknown key(s) {', '.join(hints)}; known keys: "
                           f"{', '.join(_FIELDS)}")
-    kwargs: dict[str, Any] = {}
+    hints = typing.get_type_hints(SelfTrainSettings)
     for key, raw in value.items():
-        kwargs[key] = _check_type(key, raw, where)
-    return SelfTrainSettings(**kwargs)
+        allowed = typing.get_args(hints[key]) or (hints[key],)
+        if isinstance(raw, str) and str not in allowed and typing.get_origin(hints[key]) is not \
+                typing.Literal:
+            raise ConfigError(f"config key '{where}.{key}': expected a {hints[key]}, got the "
+                              f"string {raw!r}")
 
 
-def _check_type(key: str, raw: Any, where: str) -> Any:
-    default = _FIELDS[key].default
-    if default is dataclasses.MISSING:
-        default = _FIELDS[key].default_factory()  # type: ignore[misc]
-    bad = ConfigError(f"config key '{where}.{key}': expected a value like {default!r}, "
-                      f"got {raw!r}")
-    if key in ("initial_range", "ray_drop", "persistence_threshold") and raw is None:
-        return None
-    if isinstance(default, bool) or key == "ray_drop":
-        if not isinstance(raw, bool):
-            raise bad
-        return raw
-    if isinstance(default, int) and not isinstance(default, bool):
-        if isinstance(raw, bool) or not isinstance(raw, int):
-            raise bad
-        return raw
-    if isinstance(default, float) or key == "persistence_threshold":
-        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
-            raise bad
-        return float(raw)
-    if isinstance(default, str):
-        if not isinstance(raw, str):
-            raise bad
-        return raw
-    if isinstance(default, dict):
-        if not isinstance(raw, Mapping):
-            raise bad
-        return dict(raw)
-    return raw
+def _first_line(exc: BaseException) -> str:
+    """jsonargparse's message without its indented detail lines, unknown keys named first."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return " ".join(lines[:2]) if lines else type(exc).__name__
 
 
 # Presets: the paper's schedules. "finetune" in both: the paper does not say whether each round

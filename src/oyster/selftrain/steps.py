@@ -121,8 +121,10 @@ class RefineOptions:
             .persistence_filter`) with ``labeler_params`` and ``persistence_threshold``.
         tracking: track both ways (``tracker`` and its ``tracker_params``, a ``TRACKERS`` name)
             and fill ``track_id`` / ``consistency``; False leaves the boxes untracked.
-        short_filter: mark boxes with m̃ < ``q`` as ignored.
-        long_refine: resize long tracklets to their ``percentile`` size, corner-aligned.
+        short_filter: mark boxes with m̃ < ``q`` as ignored (``REFINERS["short_track_filter"]``).
+        long_refine: resize long tracklets to their ``percentile`` size, corner-aligned
+            (``REFINERS["long_track_refine"]``).
+        refiners: more ``REFINERS`` after those two, each ``{name, params}``.
     """
 
     canonical: bool = False
@@ -136,6 +138,22 @@ class RefineOptions:
     long_refine: bool = True
     q: float = 6.0
     percentile: float = 100.0
+    refiners: Sequence[Mapping[str, Any]] = ()
+
+    def chain(self) -> list[Any]:
+        """The refiners to apply after tracking, built through ``REFINERS``: the short-tracklet
+        filter, the long-tracklet refinement (as switched on), then ``refiners`` in order."""
+        from oyster.registry import REFINERS
+
+        out = []
+        if self.short_filter:
+            out.append(REFINERS.build("short_track_filter", q=self.q))
+        if self.long_refine:
+            out.append(REFINERS.build("long_track_refine", percentile=self.percentile,
+                                      min_consistency=self.q))
+        for item in self.refiners:
+            out.append(REFINERS.build(item["name"], **dict(item.get("params") or {})))
+        return out
 
 
 @dataclass
@@ -188,7 +206,6 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
     Warns on stderr when the short-tracklet filter is on and the log has too few frames for any
     box to be kept (:func:`min_frames_for_kept`).
     """
-    from oyster.refine import apply_refinement
     from oyster.tracking import attach_tracks, track_log
 
     if not store.has(log_id):
@@ -208,9 +225,9 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
     if options.tracking:
         tracks = track_log(boxes, poses, options.tracker, log_id=log_id,
                            **dict(options.tracker_params))
-        boxes = apply_refinement(attach_tracks(boxes, tracks), short_filter=options.short_filter,
-                                 long_refine=options.long_refine, q=options.q,
-                                 percentile=options.percentile)
+        boxes = attach_tracks(boxes, tracks)
+        for refiner in options.chain():
+            boxes = refiner(boxes)
         if (options.short_filter and len(boxes) < min_frames_for_kept(options.q)
                 and any(len(b) for b in boxes)):
             from tqdm import tqdm
