@@ -144,3 +144,19 @@ def test_bad_inputs(tmp_path):
         store.write("l", [np.zeros((1, 5))])
     assert store.logs() == []
     assert LabelStore(tmp_path / "nope").logs() == []
+
+
+def test_info_is_the_metadata_as_typed_fields(tmp_path):
+    from oyster.labelstore import LogInfo
+
+    store = LabelStore(tmp_path)
+    b = Boxes.from_bev(np.array([[1.0, 2.0, 4.0, 2.0, 0.1]]), score=[0.5])
+    store.write("log", [b, Boxes.empty()], timestamps_ns=[10, 20], frame_indices=[3, 7],
+                round=2, source="detector")
+    info = store.info("log")
+    assert isinstance(info, LogInfo)
+    assert info.num_frames == 2 and info.round == 2 and info.source == "detector"
+    assert info.frame_indices.dtype == np.int64 and info.frame_indices.tolist() == [3, 7]
+    assert info.timestamps_ns.tolist() == [10, 20] and "score" in info.columns
+    store.write("bare", [b])
+    assert store.info("bare").timestamps_ns is None and store.info("bare").round is None

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,29 @@ SCHEMA = pa.schema(
         pa.field("source", pa.string()),
     ]
 )
+
+
+@dataclass(frozen=True)
+class LogInfo:
+    """What a label file records about its log, besides the boxes.
+
+    Attributes:
+        log_id: the log.
+        num_frames: frames in the file (with or without boxes).
+        frame_indices: ``(F,) int64`` the frames' indices in the source's log, sorted.
+        timestamps_ns: ``(F,) int64`` their timestamps, or None where the writer gave none.
+        columns: the optional ``Boxes`` columns present.
+        round: the self-training round that produced the labels, or None.
+        source: what produced them (``"dbscan"``, ``"detector"``, ``"dbscan+refine"``…), or None.
+    """
+
+    log_id: str
+    num_frames: int
+    frame_indices: np.ndarray
+    timestamps_ns: np.ndarray | None
+    columns: tuple[str, ...]
+    round: int | None
+    source: str | None
 
 
 class LabelStore:
@@ -197,6 +221,21 @@ class LabelStore:
         return atomic_write(path, lambda f: pq.write_table(table, f))
 
     # -- read ----------------------------------------------------------------------------------
+    def info(self, log_id: str) -> LogInfo:
+        """The file's metadata as typed fields (:class:`LogInfo`); ``DataError`` if the file is
+        missing, corrupt or of a newer schema."""
+        meta = self.metadata(log_id)
+        stamps = meta.get("timestamps_ns")
+        return LogInfo(
+            log_id=log_id,
+            num_frames=int(meta["num_frames"]),
+            frame_indices=np.asarray(meta["frame_indices"], dtype=np.int64),
+            timestamps_ns=None if stamps is None else np.asarray(stamps, dtype=np.int64),
+            columns=tuple(meta["columns"]),
+            round=None if meta.get("round") is None else int(meta["round"]),
+            source=meta.get("source"),
+        )
+
     def metadata(self, log_id: str) -> dict[str, Any]:
         """The file's metadata: ``schema_version``, ``num_frames``, ``frame_indices`` (sorted),
         ``timestamps_ns`` (or None), ``columns`` (optional Boxes columns present), ``round``,
@@ -316,4 +355,4 @@ def _check_log_id(log_id: Any) -> None:
         )
 
 
-__all__ = ["LabelStore", "SCHEMA", "SCHEMA_VERSION"]
+__all__ = ["LabelStore", "LogInfo", "SCHEMA", "SCHEMA_VERSION"]

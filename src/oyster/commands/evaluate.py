@@ -15,6 +15,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from oyster.errors import ConfigError, DataError
 from oyster.structures import FULL_RANGE, Region
 
@@ -127,26 +129,21 @@ def _check_frames(store: Any, source: Any, log_id: str, labels: str) -> None:
     """The store's log must be of this source's log: same frame count and timestamps."""
     if not store.has(log_id):
         return
-    meta = store.metadata(log_id)
+    info = store.info(log_id)
     n = source.num_frames(log_id)
-    if int(meta["num_frames"]) != n:
+    if info.num_frames != n:
         raise DataError(f"oyster evaluate: label store {labels!r}, log {log_id!r}: "
-                        f"{meta['num_frames']} frames, but the source's log has {n} "
+                        f"{info.num_frames} frames, but the source's log has {n} "
                         "(labels made on another source or config?)")
-    stamps = meta.get("timestamps_ns")
-    if stamps is not None:
-        import numpy as np
-
-        ts = source.timestamps(log_id)
-        idx = np.asarray(meta["frame_indices"], dtype=np.int64)
-        have = np.asarray([s if s is not None else -1 for s in stamps], dtype=np.int64)
-        known = have >= 0
-        bad = np.flatnonzero(known & (have != ts[idx]))
+    if info.timestamps_ns is not None:
+        ts = source.timestamps(log_id)[info.frame_indices]
+        bad = np.flatnonzero(info.timestamps_ns != ts)
         if len(bad):
             i = int(bad[0])
             raise DataError(f"oyster evaluate: label store {labels!r}, log {log_id!r}, frame "
-                            f"{int(idx[i])}: timestamp {int(have[i])} ns, but the source's frame "
-                            f"is at {int(ts[idx[i]])} ns (labels made on another source?)")
+                            f"{int(info.frame_indices[i])}: timestamp {int(info.timestamps_ns[i])}"
+                            f" ns, but the source's frame is at {int(ts[i])} ns (labels made on "
+                            "another source?)")
 
 
 def _gt_counts(gt: Any, log_ids: list[str], region: Region) -> dict[str, int]:

@@ -46,7 +46,7 @@ def _done(store: Any, log_id: str, n_frames: int) -> bool:
     if not store.has(log_id):
         return False
     try:
-        return int(store.metadata(log_id)["num_frames"]) == n_frames
+        return store.info(log_id).num_frames == n_frames
     except DataError:
         return False  # corrupt or foreign file: label again (the write replaces it atomically)
 

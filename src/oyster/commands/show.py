@@ -35,7 +35,7 @@ def frame_labels(labels: str, log_id: str, frame: int) -> Any:
         what = f"its logs: {logs[:10]}{' …' if len(logs) > 10 else ''}" if logs else (
             "it holds no label files (*.parquet)")
         raise DataError(f"oyster show --labels {labels!r}: no labels for log {log_id!r} ({what})")
-    frames = [int(i) for i in store.metadata(log_id)["frame_indices"]]
+    frames = store.info(log_id).frame_indices.tolist()
     if int(frame) not in frames:
         shown = (f"{len(frames)} frames, {frames[0]}..{frames[-1]}" if frames else "no frames")
         raise DataError(f"oyster show --labels {labels!r}: log {log_id!r} has no labels for frame "

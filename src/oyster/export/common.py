@@ -96,11 +96,8 @@ class LogLabels:
 
 def read_log(store: Any, log_id: str) -> LogLabels:
     """:class:`LogLabels` of ``log_id`` from a :class:`~oyster.labelstore.LabelStore`."""
-    meta = store.metadata(log_id)
-    frames = np.asarray(meta["frame_indices"], dtype=np.int64)
-    stamps = meta.get("timestamps_ns")
-    ts = None if stamps is None else np.asarray(stamps, dtype=np.int64)
-    return LogLabels(log_id, frames, ts, store.read(log_id))
+    info = store.info(log_id)
+    return LogLabels(log_id, info.frame_indices, info.timestamps_ns, store.read(log_id))
 
 
 def resolve_timestamps(log: LogLabels, source: Any, where: str) -> np.ndarray:

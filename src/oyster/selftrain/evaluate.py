@@ -73,8 +73,8 @@ def evaluate_store(
         truth = gt.log(log_id)
         per_frame: dict[int, Boxes] = {}
         if store.has(log_id):
-            indices = store.metadata(log_id)["frame_indices"]
-            per_frame = dict(zip((int(i) for i in indices), store.read(log_id), strict=True))
+            indices = store.info(log_id).frame_indices.tolist()
+            per_frame = dict(zip(indices, store.read(log_id), strict=True))
         preds, targets = [], []
         for i, g in enumerate(truth):
             if g is None:

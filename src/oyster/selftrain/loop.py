@@ -392,7 +392,7 @@ class SelfTrainingLoop:
             store = LabelStore(store_dir)
             if not store.has(log_id):
                 continue
-            indices = [int(i) for i in store.metadata(log_id)["frame_indices"]]
+            indices = store.info(log_id).frame_indices.tolist()
             per_frame = dict(zip(indices, store.read(log_id), strict=True))
             picks = np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))
             for p in picks:

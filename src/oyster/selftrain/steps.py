@@ -165,14 +165,14 @@ class RefinedLog:
         frames: ``(F,) int64`` the frames' indices in the source's log.
         poses: ``(F, 4, 4) float64`` their ``world_from_ego``.
         tracks: the tracker's tracks (``oyster.tracking.track_log``), None without tracking.
-        meta: the input store's metadata of the log.
+        info: the input store's record of the log (:class:`~oyster.labelstore.LogInfo`).
     """
 
     boxes: list[Boxes]
     frames: np.ndarray
     poses: np.ndarray
     tracks: Any
-    meta: dict[str, Any]
+    info: Any
 
 
 def min_frames_for_kept(q: float) -> int:
@@ -210,9 +210,9 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
 
     if not store.has(log_id):
         raise DataError(f"{store.root}: no labels for log {log_id!r}")
-    meta = store.metadata(log_id)
+    info = store.info(log_id)
     boxes = store.read(log_id)
-    frames = np.asarray(meta["frame_indices"], dtype=np.int64)
+    frames = info.frame_indices
     poses = log_poses(source, log_id, frames, str(store.root))
     if options.canonical:
         boxes = [b.canonical() for b in boxes]
@@ -237,7 +237,7 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
                        f"needs to reach m̃ >= q = {options.q:g}: every box of this log is marked "
                        "ignored (label more frames, lower q or switch the short filter off)",
                        file=sys.stderr)
-    return RefinedLog(list(boxes), frames, poses, tracks, dict(meta))
+    return RefinedLog(list(boxes), frames, poses, tracks, info)
 
 
 def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.PathLike[str] | None,
@@ -260,10 +260,10 @@ def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.Pat
     for log_id in tqdm(list(log_ids), desc="refine", unit="log", disable=not progress):
         result = refine_log_labels(source, src, log_id, options)
         if dest is not None:
-            name = result.meta.get("source")
-            dest.write(log_id, result.boxes, timestamps_ns=result.meta.get("timestamps_ns"),
+            name = result.info.source
+            dest.write(log_id, result.boxes, timestamps_ns=result.info.timestamps_ns,
                        frame_indices=result.frames,
-                       round=result.meta.get("round") if round_index is None else round_index,
+                       round=result.info.round if round_index is None else round_index,
                        source=f"{name}+refine" if name else "refine")
         if on_log is not None:
             on_log(log_id, result)
