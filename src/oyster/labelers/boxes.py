@@ -50,10 +50,12 @@ def boxes_from_clusters(
     if not valid.any():
         return empty_boxes()
     k = int(labels.max()) + 1
-    order = np.argsort(labels[valid], kind="stable")
-    lab = labels[valid][order]
-    pts = np.asarray(points, dtype=np.float64)[valid][order]
-    ids, starts = np.unique(lab, return_index=True)
+    order = np.flatnonzero(valid)
+    order = order[np.argsort(labels[order], kind="stable")]
+    lab = labels[order]
+    pts = np.asarray(points, dtype=np.float64)[order]
+    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    ids = lab[starts]
     top = np.full(k, -np.inf)
     bottom = np.full(k, np.inf)
     top[ids] = np.maximum.reduceat(pts[:, 2], starts)

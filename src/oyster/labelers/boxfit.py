@@ -29,7 +29,9 @@ from oyster.geometry.transforms import wrap_angle
 
 CRITERIA = ("area", "closeness", "variance")
 _D0 = 0.01  # closeness floor, metres (Zhang et al. 2017)
-_CHUNK = 2_000_000  # headings x points evaluated at once (bounds memory to ~100 MB)
+# Headings x points evaluated at once: the block's float32 temporaries (~1.6 MB each) stay in the
+# CPU cache, which makes the search ~1.7x faster than whole-array passes (same arithmetic).
+_CHUNK = 400_000
 
 
 def _headings(step: float) -> np.ndarray:
@@ -95,10 +97,15 @@ def fit_lshape_batch(
     keep = (labels >= 0) & (labels < k)
     if k == 0 or not keep.any():
         return out
-    order = np.argsort(labels[keep], kind="stable")
-    lab = labels[keep][order]
-    p = pts[keep][order]
-    ids, starts, counts = np.unique(lab, return_index=True, return_counts=True)
+    if keep.all() and np.all(labels[1:] >= labels[:-1]):  # already grouped (boxes_from_clusters)
+        lab, p = labels, pts
+    else:
+        order = np.flatnonzero(keep)
+        order = order[np.argsort(labels[order], kind="stable")]
+        lab, p = labels[order], pts[order]
+    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    ids = lab[starts]
+    counts = np.diff(np.append(starts, len(lab)))
     # Centre each cluster first: projections stay small, so the float64 sums are accurate.
     centre = np.add.reduceat(p, starts, axis=0) / counts[:, None]
     seg = np.repeat(np.arange(len(ids)), counts)
@@ -106,15 +113,16 @@ def fit_lshape_batch(
 
     # The heading search runs in float32 (cluster-centred coordinates: micrometre precision, half
     # the memory traffic of the (headings x points) arrays); the final rectangle in float64.
-    q32 = q.astype(np.float32)
+    q32 = np.ascontiguousarray(q.T, dtype=np.float32)  # (2, N): contiguous x and y rows
 
     thetas = _headings(step)
     best_score = np.full(len(ids), -np.inf)
     best_theta = np.zeros(len(ids))
     per_chunk = max(1, _CHUNK // max(len(q), 1))
+    work = _Workspace(min(per_chunk, len(thetas)), len(q))
     for t0 in range(0, len(thetas), per_chunk):
         th = thetas[t0 : t0 + per_chunk]
-        score = _scores(q32, starts, counts, th, criterion)  # (T, K)
+        score = _scores(q32, starts, counts, th, criterion, work)  # (T, K)
         # argmax takes the first (smallest) heading among equal scores; strict > across chunks.
         j = np.argmax(score, axis=0)
         s = score[j, np.arange(len(ids))]
@@ -139,36 +147,59 @@ def fit_lshape_batch(
     return out
 
 
+class _Workspace:
+    """Reused ``(T, N) float32`` buffers of the heading search (no allocation per block)."""
+
+    def __init__(self, n_headings: int, n_points: int) -> None:
+        self.bufs = [np.empty((n_headings, n_points), np.float32) for _ in range(3)]
+
+    def get(self, n_headings: int) -> list[np.ndarray]:
+        return [b[:n_headings] for b in self.bufs]
+
+
 def _scores(
-    q: np.ndarray, starts: np.ndarray, counts: np.ndarray, th: np.ndarray, criterion: str
+    q: np.ndarray, starts: np.ndarray, counts: np.ndarray, th: np.ndarray, criterion: str,
+    work: _Workspace,
 ) -> np.ndarray:
-    """``(T, K)`` criterion value per heading and cluster (larger is better); ``q`` holds each
-    cluster's points relative to the cluster's mean, sorted by cluster."""
+    """``(T, K)`` criterion value per heading and cluster (larger is better); ``q`` ``(2, N)``
+    holds each cluster's points relative to the cluster's mean, sorted by cluster.
+
+    The arithmetic is the plain expression's, operation by operation, written into reused buffers.
+    """
     c, s = np.cos(th).astype(q.dtype)[:, None], np.sin(th).astype(q.dtype)[:, None]
-    c1 = q[:, 0] * c + q[:, 1] * s  # (T, N)
-    c2 = q[:, 1] * c - q[:, 0] * s
+    c1, c2, tmp = work.get(len(th))
+    np.multiply(q[0], c, out=c1)  # c1 = q_x cos + q_y sin   (T, N)
+    np.multiply(q[1], s, out=tmp)
+    c1 += tmp
+    np.multiply(q[1], c, out=c2)  # c2 = q_y cos - q_x sin
+    np.multiply(q[0], s, out=tmp)
+    c2 -= tmp
     lo1, hi1 = np.minimum.reduceat(c1, starts, axis=1), np.maximum.reduceat(c1, starts, axis=1)
     lo2, hi2 = np.minimum.reduceat(c2, starts, axis=1), np.maximum.reduceat(c2, starts, axis=1)
     if criterion == "area":
         return -(hi1 - lo1).astype(np.float64) * (hi2 - lo2)
-    d1 = _edge_distance(c1, lo1, hi1, counts)
-    d2 = _edge_distance(c2, lo2, hi2, counts)
+    d1 = _edge_distance(c1, lo1, hi1, counts)  # in place of c1
+    d2 = _edge_distance(c2, lo2, hi2, counts)  # in place of c2
     if criterion == "closeness":
-        inv = 1.0 / np.maximum(np.minimum(d1, d2), np.float32(_D0))
-        return np.add.reduceat(inv.astype(np.float64), starts, axis=1)
+        inv = np.minimum(d1, d2, out=d1)
+        np.maximum(inv, np.float32(_D0), out=inv)
+        np.divide(np.float32(1.0), inv, out=inv)
+        return np.add.reduceat(inv, starts, axis=1, dtype=np.float64)
     # variance: points nearer edge 1 vote with d1, points nearer edge 2 with d2.
     return -(_masked_var(d1, d1 < d2, starts) + _masked_var(d2, d2 < d1, starts))
 
 
 def _edge_distance(c: np.ndarray, lo: np.ndarray, hi: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """Distance of each point to the nearer edge of one axis, the edge chosen per cluster by the
-    smaller norm of the distance vector (Zhang et al.: ``||c_max - C|| <= ||C - c_min||``).
+    smaller norm of the distance vector (Zhang et al.: ``||c_max - C|| <= ||C - c_min||``),
+    written over ``c``.
 
     ``sum (hi - c)^2 - sum (c - lo)^2 = (hi - lo) (M (hi + lo) - 2 sum c)`` and ``sum c = 0`` for
     mean-centred points, so the upper edge is chosen iff ``hi + lo <= 0``: no reduction at all.
     """
     edge = np.where(hi + lo <= 0, hi, lo)
-    return np.abs(np.repeat(edge, counts, axis=1) - c)
+    np.subtract(np.repeat(edge, counts, axis=1), c, out=c)  # the cluster's edge at every point
+    return np.abs(c, out=c)
 
 
 def _masked_var(d: np.ndarray, mask: np.ndarray, starts: np.ndarray) -> np.ndarray:

@@ -37,7 +37,6 @@ class GroundFit:
     Attributes:
         non_ground: ``(N,) bool``, True for points kept (more than ``margin`` above the plane).
         plane: ``(3,) float64`` ``(a, b, c)`` of the final plane ``z = a x + b y + c`` (metres).
-        core: ``(N,) bool`` DBSCAN core points of the first pass (reusable by the second pass).
         non_noise: ``(N,) bool`` non-outlier points of the first pass.
         first_pass: the first pass's :class:`oyster.labelers.cluster.Neighbourhood`, so that the
             second DBSCAN can reuse it (``first_pass.subset(non_ground)``); None for no points.
@@ -45,9 +44,16 @@ class GroundFit:
 
     non_ground: np.ndarray
     plane: np.ndarray
-    core: np.ndarray
     non_noise: np.ndarray
     first_pass: Neighbourhood | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def core(self) -> np.ndarray:
+        """``(N,) bool`` DBSCAN core points of the first pass (searched on first access: the
+        noise mask alone needs fewer searches)."""
+        if self.first_pass is None:
+            return np.zeros(len(self.non_ground), bool)
+        return self.first_pass.core
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         """Plane height ``(M,) float64`` at ``(M, >=2)`` positions."""
@@ -91,17 +97,14 @@ def fit_ground(
     n = len(pts)
     if n == 0:
         empty = np.zeros(0, bool)
-        return GroundFit(empty, np.zeros(3), empty, empty)
+        return GroundFit(empty, np.zeros(3), empty)
     first = neighbourhood(pts, eps, min_samples)
-    core, non_noise = first.core, first.non_noise()
+    non_noise = first.non_noise()
     base = pts[non_noise] if non_noise.sum() >= 3 else pts
-    # Lowest first, so "the lowest points make up the number" is a prefix.
-    base = base[np.argsort(base[:, 2], kind="stable")]
     if len(base) < 3:
         plane = np.array([0.0, 0.0, float(base[:, 2].min())])
     else:
-        ceiling = np.percentile(base[:, 2], percentile)
-        cand = base[: max(int(np.searchsorted(base[:, 2], ceiling, side="right")), min_points)]
+        cand = _candidates(base, percentile, min_points)
         plane = fit_plane_ransac(cand, ransac_trials, ransac_threshold, rng=seed)
         # Round 2 on the candidates not above the first plane: objects' lowest parts, curbs and
         # low vegetation that pulled the first fit up are gone.
@@ -112,7 +115,21 @@ def fit_ground(
             plane = fit_plane_ransac(below, ransac_trials, ransac_threshold, rng=seed + 1)
     plane = plane + np.array([0.0, 0.0, offset])
     non_ground = pts[:, 2] > plane_height(plane, pts) + margin
-    return GroundFit(non_ground, plane, core, non_noise, first)
+    return GroundFit(non_ground, plane, non_noise, first)
+
+
+def _candidates(base: np.ndarray, percentile: float, min_points: int) -> np.ndarray:
+    """The ground candidates of ``(M, 3)`` points, lowest first (stable): those at or below the
+    ``percentile``-th height, or the ``min_points`` lowest when fewer lie there.
+
+    The same array as sorting all of ``base`` by height and taking that prefix, but only the
+    candidates are sorted (the percentile is found by partitioning).
+    """
+    z = base[:, 2]
+    low = np.flatnonzero(z <= np.percentile(z, percentile))
+    if len(low) < min_points:
+        low = np.argsort(z, kind="stable")[:min_points]
+    return base[low[np.argsort(z[low], kind="stable")]]
 
 
 def remove_ground(points: np.ndarray, **kwargs: float) -> np.ndarray:
