@@ -3,6 +3,7 @@
     python benchmarks/bench_train.py                      # both presets, default workers
     python benchmarks/bench_train.py --presets synthetic --batches 8 --workers 4
     python benchmarks/bench_train.py --no-train           # the data pipeline only
+    python benchmarks/bench_train.py --presets paper --precision bf16-mixed --channels-last
 
 Presets:
 
@@ -13,26 +14,35 @@ Presets:
 
 For each preset it measures, in the same run:
 
-1. **data pipeline**: samples/s of the training ``DataLoader`` (sweep stacking, ray dropping,
-   voxelising, label cropping, collation) with the module's default workers and, as a reference, in
-   the main process (``num_workers=0``). Frames come from the synthetic source's on-disk cache
-   (``cache_dir``, warmed first), as a real data set is read from disk; ``--simulate`` times the
-   ray-casting simulator in the loop instead. Steady state: the first batch (worker start-up) is
-   not timed.
-2. **training step**: samples/s of ``DetectorModule`` transfer + densify + ``training_step`` +
-   backward + AdamW step, on CUDA when present (else CPU), when ``oyster.models`` is available.
+1. **data pipeline, CPU path** (the default): samples/s of the training ``DataLoader`` (sweep
+   stacking, ray dropping, voxelising, label cropping, collation) with the module's default workers
+   and, as a reference, in the main process (``num_workers=0``). Frames come from the synthetic
+   source's on-disk cache (``cache_dir``, warmed first), as a real data set is read from disk;
+   ``--simulate`` times the ray-casting simulator in the loop instead. Steady state: the first
+   batch (worker start-up) is not timed.
+2. **data pipeline, device path** (``device_transforms=True``): the same loader whose workers only
+   read (points, beams, poses, targets, ray-drop draws), then the transfer and
+   ``OysterDataModule.on_after_batch_transfer`` (stacking, ray dropping, voxelising as torch ops)
+   on CUDA when present, else on this CPU, in the main process; with the default workers and with
+   none. Also the device transforms alone (a loaded batch, transfer + transforms, repeated).
+3. **training step**: samples/s of ``DetectorModule`` transfer + densify + ``training_step`` +
+   backward + AdamW step, on CUDA when present (else CPU), when ``oyster.models`` is available;
+   ``--precision bf16-mixed`` runs it under bf16 autocast and ``--channels-last`` in the
+   channels-last layout (the model's ``channels_last`` option).
 3. **memory**: peak Python-heap allocation of the main process during loading (tracemalloc), the
    peak RSS of the process and of its (worker) children, the sparse batch's size against the dense
    tensor it replaces, and the peak CUDA memory of the training step.
 
-It prints the ratio *data pipeline rate / training step rate*; the target is >= 2 (the pipeline is
-never the bottleneck). Run by hand; never a test.
+It prints the ratios *device path / CPU path* and *data pipeline rate / training step rate* for
+both paths; the target of the latter is >= 2 (the pipeline is never the bottleneck). Run by hand;
+never a test.
 """
 
 from __future__ import annotations
 
 import argparse
 import resource
+import statistics
 import sys
 import tempfile
 import time
@@ -105,13 +115,15 @@ def _write_labels(src: Any, root: Path) -> None:
         store.write(log, boxes)
 
 
-def _datamodule(p: dict[str, Any], spec: Any, labels: Path, workers: int | None) -> Any:
+def _datamodule(p: dict[str, Any], spec: Any, labels: Path, workers: int | None,
+                device_transforms: bool = False) -> Any:
     from oyster.data.datamodule import OysterDataModule
 
     dm = OysterDataModule(
         spec, labels=str(labels), splits=None, val_split=None, test_split=None,
         train_region=p["train_region"], grid=p["grid"], ray_drop=p["ray_drop"],
         batch_size=p["batch_size"], num_workers=workers, frame_stride=p["frame_stride"],
+        device_transforms=device_transforms,
     )
     dm.setup("fit")
     return dm
@@ -129,25 +141,44 @@ def heap_peak_mb(dm: Any, batches: int) -> float:
     return peak / 2**20
 
 
-def time_loader(dm: Any, batches: int) -> dict[str, Any]:
-    """Steady-state samples/s over ``batches`` batches after the first, and batch sizes."""
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_loader(dm: Any, batches: int, device: torch.device | None = None) -> dict[str, Any]:
+    """Steady-state samples/s over ``batches`` batches after the first, and batch sizes.
+
+    With ``device`` (the device path) each batch is also moved there and put through the data
+    module's ``on_after_batch_transfer`` (stacking, ray dropping, voxelising on the device).
+    """
+
+    def finish(batch: Any) -> Any:
+        if device is None:
+            return batch
+        return dm.on_after_batch_transfer(batch.to(device), 0)
+
     loader = dm.train_dataloader()
     it = iter(loader)
-    first = next(it)
+    first = finish(next(it))
+    if device is not None:
+        _sync(device)
     t0 = time.perf_counter()
     n, voxels, done = 0, 0, 0
     while done < batches:
         try:
-            batch = next(it)
+            batch = finish(next(it))
         except StopIteration:  # short log: start another epoch
             it = iter(loader)
             continue
-        n += batch["batch_size"]
-        voxels += len(batch["voxels"])
+        n += batch.batch_size
+        voxels += len(batch.voxels)
         done += 1
+    if device is not None:
+        _sync(device)
     dt = time.perf_counter() - t0
     del it, loader
-    c, h, w = first["grid"].shape
+    c, h, w = first.grid.shape
     return {
         "samples_per_s": n / dt,
         "voxels_per_sample": voxels / max(n, 1),
@@ -157,25 +188,42 @@ def time_loader(dm: Any, batches: int) -> dict[str, Any]:
     }
 
 
-def time_training(p: dict[str, Any], batch: dict[str, Any], steps: int, device: torch.device,
-                  batch_size: int) -> dict[str, float] | None:
+def time_device_transforms(dm: Any, device: torch.device, repeats: int) -> float:
+    """Samples/s of transfer + ``on_after_batch_transfer`` alone, on one loaded raw batch."""
+    raw = next(iter(dm.train_dataloader()))
+    if device.type == "cuda":
+        raw = raw.pin_memory()
+    dm.on_after_batch_transfer(raw.to(device), 0)  # warm-up
+    _sync(device)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        dm.on_after_batch_transfer(raw.to(device), 0)
+    _sync(device)
+    return repeats * raw.batch_size / (time.perf_counter() - t0)
+
+
+def time_training(p: dict[str, Any], batch: Any, steps: int, device: torch.device,
+                  batch_size: int, precision: str = "32",
+                  channels_last: bool = False) -> dict[str, float] | None:
     """Samples/s of transfer + densify + training_step + backward + AdamW step."""
     try:
         from oyster.models.detector import DetectorModule
     except ImportError as exc:
         print(f"  training step: skipped ({exc})")
         return None
-    from oyster.data.datamodule import collate
+    import contextlib
+
+    from oyster.data.batch import Sample, collate
 
     # Re-batch the first samples to the requested training batch size.
     samples = []
-    for b in range(min(batch_size, batch["batch_size"])):
-        v = batch["voxels"]
-        samples.append({"voxels": v[v[:, 0] == b][:, 1:], "boxes": batch["boxes"][b],
-                        "ignore": batch["ignore"][b], "gt": None, "grid": batch["grid"],
-                        "meta": batch["meta"][b]})
+    v = batch.voxels.cpu()
+    for b in range(min(batch_size, batch.batch_size)):
+        samples.append(Sample(voxels=v[v[:, 0] == b][:, 1:], boxes=batch.boxes[b].cpu(),
+                              ignore=batch.ignore[b].cpu(), gt=None, grid=batch.grid,
+                              meta=batch.meta[b]))
     batch = collate(samples)
-    kwargs: dict[str, Any] = {"grid": batch["grid"]}
+    kwargs: dict[str, Any] = {"grid": batch.grid, "channels_last": channels_last}
     if p["network"] is not None:
         kwargs["network"] = p["network"]
     module = DetectorModule(**kwargs).to(device)
@@ -188,10 +236,15 @@ def time_training(p: dict[str, Any], batch: dict[str, Any], steps: int, device: 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
 
+    def autocast() -> Any:
+        if precision == "bf16-mixed":
+            return torch.autocast(device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
     def step() -> None:
         b = module.transfer_batch_to_device(batch, device, 0)
-        b = module.on_after_batch_transfer(b, 0)
-        loss = module.training_step(b, 0)
+        with autocast():
+            loss = module.training_step(b, 0)
         if isinstance(loss, dict):
             loss = loss["loss"]
         opt.zero_grad(set_to_none=True)
@@ -211,7 +264,7 @@ def time_training(p: dict[str, Any], batch: dict[str, Any], steps: int, device: 
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         dt = time.perf_counter() - t0
-    out = {"samples_per_s": steps * batch["batch_size"] / dt, "batch_size": batch["batch_size"],
+    out = {"samples_per_s": steps * batch.batch_size / dt, "batch_size": batch.batch_size,
            "params_m": sum(x.numel() for x in module.parameters()) / 1e6}
     if device.type == "cuda":
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
@@ -238,14 +291,43 @@ def run_preset(name: str, args: argparse.Namespace, tmp: Path) -> None:
           f"{'simulated in the loop' if args.simulate else 'read from the on-disk cache'} "
           f"(simulating one took {sim_s * 1e3:.0f} ms)")
 
-    ref_dm = _datamodule(p, spec, tmp / f"labels_{name}", 0)
+    labels = tmp / f"labels_{name}"
+    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
+    ref_dm = _datamodule(p, spec, labels, 0)
     heap = heap_peak_mb(ref_dm, 2)
-    ref = time_loader(ref_dm, args.batches)
-    main = time_loader(_datamodule(p, spec, tmp / f"labels_{name}", workers), args.batches)
-    print(f"  data pipeline, main process (reference): {ref['samples_per_s']:8.2f} samples/s "
-          f"({1e3 / ref['samples_per_s']:.0f} ms/sample)")
-    print(f"  data pipeline, {workers} workers (default):  {main['samples_per_s']:8.2f} samples/s "
-          f"({main['samples_per_s'] / ref['samples_per_s']:.2f}x the reference)")
+    runs = {  # (data module, device of the device path or None)
+        "cpu-0": (ref_dm, None),
+        "cpu-w": (_datamodule(p, spec, labels, workers), None),
+        "dev-0": (_datamodule(p, spec, labels, 0, device_transforms=True), device),
+        "dev-w": (_datamodule(p, spec, labels, workers, device_transforms=True), device),
+    }
+    rates: dict[str, list[float]] = {k: [] for k in runs}
+    results: dict[str, dict[str, Any]] = {}
+    for _ in range(args.repeats):  # interleaved, so drifts of a shared machine hit all alike
+        for key, (dm, dev) in runs.items():
+            results[key] = time_loader(dm, args.batches, dev)
+            rates[key].append(results[key]["samples_per_s"])
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    alone = statistics.median(time_device_transforms(runs["dev-w"][0], device, args.batches)
+                              for _ in range(args.repeats))
+    same = _same_batch(results["cpu-0"]["first_batch"], results["dev-0"]["first_batch"])
+    main = results["cpu-w"]
+
+    def spread(key: str) -> str:
+        return f"(median of {len(rates[key])}: " + ", ".join(f"{r:.1f}" for r in rates[key]) + ")"
+
+    print(f"  data pipeline, CPU path, main process (reference): {med['cpu-0']:8.2f} samples/s "
+          f"({1e3 / med['cpu-0']:.0f} ms/sample) {spread('cpu-0')}")
+    print(f"  data pipeline, CPU path, {workers} workers (default): {med['cpu-w']:8.2f} samples/s "
+          f"({med['cpu-w'] / med['cpu-0']:.2f}x the reference) {spread('cpu-w')}")
+    print(f"  data pipeline, device path on {device.type}, main process: {med['dev-0']:8.2f} "
+          f"samples/s ({med['dev-0'] / med['cpu-0']:.2f}x the reference) {spread('dev-0')}")
+    print(f"  data pipeline, device path on {device.type}, {workers} workers: {med['dev-w']:8.2f} "
+          f"samples/s ({med['dev-w'] / med['cpu-w']:.2f}x the CPU path with {workers} workers) "
+          f"{spread('dev-w')}")
+    print(f"  device transforms alone on {device.type} (transfer + stack + ray drop + voxelise "
+          f"of a loaded batch): {alone:8.2f} samples/s")
+    print(f"  device path == CPU path on the first batch: {'yes' if same else 'NO'}")
     print(f"  batch size: {main['voxels_per_sample']:.0f} voxels/sample = "
           f"{main['sparse_mb_per_sample']:.1f} MB sparse vs {main['dense_mb_per_sample']:.0f} MB "
           f"dense ({main['dense_mb_per_sample'] / main['sparse_mb_per_sample']:.0f}x smaller)")
@@ -256,17 +338,26 @@ def run_preset(name: str, args: argparse.Namespace, tmp: Path) -> None:
 
     if args.no_train:
         return
-    device = torch.device("cuda" if torch.cuda.is_available() and not args.cpu else "cpu")
     train_bs = p["batch_size"] if device.type == "cuda" else min(p["batch_size"], args.cpu_batch)
-    tr = time_training(p, main["first_batch"], args.steps, device, train_bs)
+    tr = time_training(p, main["first_batch"], args.steps, device, train_bs, args.precision,
+                       args.channels_last)
     if tr is None:
         return
     extra = f", CUDA peak {tr['cuda_peak_mb']:.0f} MB" if "cuda_peak_mb" in tr else ""
     print(f"  training step on {device.type} (batch {tr['batch_size']}, {tr['params_m']:.2f} M "
-          f"params): {tr['samples_per_s']:8.2f} samples/s{extra}")
-    ratio = main["samples_per_s"] / tr["samples_per_s"]
-    verdict = "OK" if ratio >= 2 else "BELOW TARGET"
-    print(f"  ratio data pipeline / training step: {ratio:.2f} (target >= 2: {verdict})")
+          f"params, precision {args.precision}, channels_last {args.channels_last}): "
+          f"{tr['samples_per_s']:8.2f} samples/s{extra}")
+    for label, key in (("CPU path", "cpu-w"), ("device path", "dev-w")):
+        ratio = med[key] / tr["samples_per_s"]
+        verdict = "OK" if ratio >= 2 else "BELOW TARGET"
+        print(f"  ratio data pipeline ({label}, {workers} workers) / training step: {ratio:.2f} "
+              f"(target >= 2: {verdict})")
+
+
+def _same_batch(a: Any, b: Any) -> bool:
+    """The two paths' batches hold the same voxels, targets and meta."""
+    return (a.meta == b.meta and torch.equal(a.voxels.cpu(), b.voxels.cpu())
+            and all(torch.equal(x.cpu(), y.cpu()) for x, y in zip(a.boxes, b.boxes, strict=True)))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -281,9 +372,20 @@ def main(argv: list[str] | None = None) -> int:
                     help="training batch on CPU (the paper's 8 takes minutes per step)")
     ap.add_argument("--simulate", action="store_true", help="ray-cast frames in the loop")
     ap.add_argument("--no-train", action="store_true", help="skip the training step")
-    ap.add_argument("--cpu", action="store_true", help="train on CPU even with CUDA")
+    ap.add_argument("--cpu", action="store_true",
+                    help="train and run the device path on CPU even with CUDA")
+    ap.add_argument("--repeats", type=int, default=3, help="repeats of each loader timing (median)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads of the main process (default: torch's); 1 keeps the device "
+                         "path on a CPU from fighting the loader workers for the cores")
+    ap.add_argument("--precision", default="32", choices=["32", "bf16-mixed"],
+                    help="training step precision (bf16-mixed: bf16 autocast)")
+    ap.add_argument("--channels-last", action="store_true",
+                    help="training step in channels-last layout (DetectorModule channels_last)")
     args = ap.parse_args(argv)
     torch.manual_seed(0)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CUDA "
           f"{torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'none'}")
     with tempfile.TemporaryDirectory() as tmp:

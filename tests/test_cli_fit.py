@@ -21,7 +21,7 @@ def _one_thread_and_quiet():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny convolutions: one thread beats two contended ones by far
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*(overridden|does not have many workers|"
+        warnings.filterwarnings("ignore", message=".*(does not have many workers|"
                                 "LeafSpec|litlogger|args parameter is intended).*")
         yield
     torch.set_num_threads(threads)
@@ -87,3 +87,19 @@ def test_predict_takes_the_architecture_from_the_checkpoint(labels: Path, tmp_pa
     assert main(["predict", *common, "--ckpt_path", str(ckpt), "--prediction.output_dir", str(out),
                  "--model.init_args.network.init_args.fpn_channels", "24"]) == 0
     assert LabelStore(out).logs() == ["synth-000"]
+
+
+def test_fit_on_the_device_data_path(labels: Path, tmp_path: Path) -> None:
+    # data.init_args.device_transforms: workers only read; stacking and voxelising run on the
+    # batch's device (the CPU here). Same seed, same batches: the same weights as the CPU path.
+    weights = []
+    for device_path in ("false", "true"):
+        run = tmp_path / f"run-{device_path}"
+        assert main(["fit", "--config", str(SMOKE), "--trainer.default_root_dir", str(run),
+                     "--data.init_args.labels", str(labels), "--trainer.max_epochs", "1",
+                     "--trainer.limit_val_batches", "0",
+                     "--data.init_args.device_transforms", device_path]) == 0
+        (ckpt,) = run.rglob("*.ckpt")
+        weights.append(torch.load(ckpt, weights_only=True)["state_dict"])
+    for k, v in weights[0].items():
+        assert torch.equal(v, weights[1][k]), k

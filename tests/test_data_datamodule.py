@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from oyster import Boxes, ConfigError, DataError, Frame
+from oyster.data.batch import Sample, SampleMeta, SweepBatch
 from oyster.data.datamodule import (
     EpochSampler,
     OysterDataModule,
@@ -99,9 +102,12 @@ def make_dm(source, labels, **kw):
 
 
 def check_contract(batch, grid, batch_size):
-    assert set(batch) == {"voxels", "batch_size", "grid", "boxes", "ignore", "gt", "meta"}
-    assert batch["batch_size"] == batch_size and batch["grid"] == grid
-    v = batch["voxels"]
+    assert isinstance(batch, SweepBatch)
+    assert {f.name for f in dataclasses.fields(batch)} == {"voxels", "grid", "boxes", "ignore",
+                                                            "gt", "meta", "bev"}
+    assert batch.bev is None  # densified by the model, on its device
+    assert batch.batch_size == batch_size and batch.grid == grid
+    v = batch.voxels
     assert v.dtype == torch.int64 and v.ndim == 2 and v.shape[1] == 4 and len(v) > 0
     c, h, w = grid.shape
     assert v[:, 0].min() >= 0 and v[:, 0].max() < batch_size
@@ -110,14 +116,16 @@ def check_contract(batch, grid, batch_size):
     assert v[:, 3].min() >= 0 and v[:, 3].max() < w
     assert len(torch.unique(v, dim=0)) == len(v)
     for key in ("boxes", "ignore", "gt", "meta"):
-        assert len(batch[key]) == batch_size
-    for boxes, ignore in zip(batch["boxes"], batch["ignore"], strict=True):
+        assert len(getattr(batch, key)) == batch_size
+    for boxes, ignore in zip(batch.boxes, batch.ignore, strict=True):
         assert boxes.dtype == torch.float32 and boxes.ndim == 2 and boxes.shape[1] == 5
         assert ignore.dtype == torch.bool and ignore.shape == (len(boxes),)
         if len(boxes):
             assert grid.region.contains(boxes[:, :2].numpy()).all()
-    for meta in batch["meta"]:
-        assert {"log_id", "index", "timestamp_ns"} <= set(meta)
+    for meta in batch.meta:
+        assert isinstance(meta, SampleMeta)
+        assert isinstance(meta.log_id, str) and isinstance(meta.index, int)
+        assert isinstance(meta.timestamp_ns, int)
 
 
 def test_no_file_io_in_init(tmp_path):
@@ -134,14 +142,14 @@ def test_train_batches_obey_the_contract(source, labels):
     near = SMALL_GRID.with_region(NEAR_RANGE)
     assert dm.datasets["train"].grid == near and dm.datasets["val"].grid == SMALL_GRID
     batches = list(dm.train_dataloader())
-    assert [b["batch_size"] for b in batches] == [3, 3, 3, 3, 2]  # 14 samples, no resampling
+    assert [b.batch_size for b in batches] == [3, 3, 3, 3, 2]  # 14 samples, no resampling
     seen = []
     for b in batches:
-        check_contract(b, near, b["batch_size"])
-        assert b["gt"] == [None] * b["batch_size"]  # ground truth never reaches training
-        for boxes, ignore, meta in zip(b["boxes"], b["ignore"], b["meta"], strict=True):
-            t = meta["index"]
-            seen.append((meta["log_id"], t))
+        check_contract(b, near, b.batch_size)
+        assert b.gt == [None] * b.batch_size  # ground truth never reaches training
+        for boxes, ignore, meta in zip(b.boxes, b.ignore, b.meta, strict=True):
+            t = meta.index
+            seen.append((meta.log_id, t))
             if t == 2:
                 assert boxes.shape == (0, 5)  # an empty label set is a legal target
             else:
@@ -156,20 +164,20 @@ def test_val_batches_full_range_with_ground_truth(source, labels):
     dm = make_dm(source, labels, frame_stride=3)
     dm.setup("validate")
     batches = list(dm.val_dataloader())
-    metas = [m for b in batches for m in b["meta"]]
-    assert [(m["log_id"], m["index"]) for m in metas] == [("log_b", 0), ("log_b", 3), ("log_b", 6)]
+    metas = [m for b in batches for m in b.meta]
+    assert [(m.log_id, m.index) for m in metas] == [("log_b", 0), ("log_b", 3), ("log_b", 6)]
     b = batches[0]
     check_contract(b, SMALL_GRID, 3)
-    assert len(b["boxes"][0]) == 3  # full range keeps the far box
-    assert all(isinstance(g, Boxes) and len(g) == 2 for g in b["gt"])
+    assert len(b.boxes[0]) == 3  # full range keeps the far box
+    assert all(isinstance(g, Boxes) and len(g) == 2 for g in b.gt)
 
 
 def test_predict_covers_every_frame_without_targets(source, labels):
     dm = make_dm(source, None, frame_stride=3, predict_split="val")
     dm.setup("predict")
-    metas = [m for b in dm.predict_dataloader() for m in b["meta"]]
-    assert [m["index"] for m in metas] == list(range(NUM_FRAMES))
-    assert all(not m["has_labels"] for m in metas)
+    metas = [m for b in dm.predict_dataloader() for m in b.meta]
+    assert [m.index for m in metas] == list(range(NUM_FRAMES))
+    assert all(not m.has_labels for m in metas)
 
 
 def test_batch_densifies_to_the_hand_stacked_sweeps(source, labels):
@@ -177,7 +185,7 @@ def test_batch_densifies_to_the_hand_stacked_sweeps(source, labels):
     # hand stacking → voxelize → dense.
     ds = SweepDataset(source, [("log_a", 5), ("log_a", 1)], SMALL_GRID, labels=labels)
     batch = collate([ds[0], ds[1]])
-    dense = densify(batch["voxels"], 2, SMALL_GRID)
+    dense = densify(batch.voxels, 2, SMALL_GRID)
     for b, t in enumerate((5, 1)):
         frames = [source.frame("log_a", i) if i >= 0 else None for i in range(t, t - 5, -1)]
         ref = torch.from_numpy(voxelize(stack_sweeps(frames), SMALL_GRID))
@@ -195,7 +203,7 @@ def test_ray_dropped_sample_equals_dropping_whole_sweeps(source, labels, per_swe
     drop = RayDrop(per_sweep=per_sweep)
     ds = SweepDataset(source, [("log_b", 6)], SMALL_GRID, labels=labels, ray_drop=drop, seed=9)
     for epoch in range(6):
-        got = ds[(epoch, 0)]["voxels"].numpy()
+        got = ds[(epoch, 0)].voxels.numpy()
         rng = sample_rng(9, epoch, "log_b", 6)
         params = drop.sample(rng)
         frames = [source.frame("log_b", i) for i in range(6, 1, -1)]
@@ -211,19 +219,21 @@ def test_ray_dropped_sample_equals_dropping_whole_sweeps(source, labels, per_swe
 def test_collate_shapes():
     grid = VoxelGrid()
     samples = [
-        {"voxels": torch.tensor([[0, 1, 2], [3, 4, 5]]), "boxes": torch.zeros(0, 5),
-         "ignore": torch.zeros(0, dtype=torch.bool), "gt": None, "grid": grid, "meta": {"i": 0}},
-        {"voxels": torch.zeros(0, 3, dtype=torch.int64), "boxes": torch.ones(2, 5),
-         "ignore": torch.tensor([True, False]), "gt": None, "grid": grid, "meta": {"i": 1}},
-        {"voxels": torch.tensor([[7, 8, 9]]), "boxes": torch.ones(1, 5),
-         "ignore": torch.tensor([False]), "gt": Boxes.empty(), "grid": grid, "meta": {"i": 2}},
+        Sample(voxels=torch.tensor([[0, 1, 2], [3, 4, 5]]), boxes=torch.zeros(0, 5),
+               ignore=torch.zeros(0, dtype=torch.bool), gt=None, grid=grid,
+               meta=SampleMeta("log", 0)),
+        Sample(voxels=torch.zeros(0, 3, dtype=torch.int64), boxes=torch.ones(2, 5),
+               ignore=torch.tensor([True, False]), gt=None, grid=grid, meta=SampleMeta("log", 1)),
+        Sample(voxels=torch.tensor([[7, 8, 9]]), boxes=torch.ones(1, 5),
+               ignore=torch.tensor([False]), gt=Boxes.empty(), grid=grid,
+               meta=SampleMeta("log", 2)),
     ]
     batch = collate(samples)
-    assert batch["voxels"].tolist() == [[0, 0, 1, 2], [0, 3, 4, 5], [2, 7, 8, 9]]
-    assert batch["batch_size"] == 3 and batch["grid"] is grid
-    assert [tuple(b.shape) for b in batch["boxes"]] == [(0, 5), (2, 5), (1, 5)]
-    assert [m["i"] for m in batch["meta"]] == [0, 1, 2]
-    other = dict(samples[0], grid=grid.with_region(NEAR_RANGE))
+    assert batch.voxels.tolist() == [[0, 0, 1, 2], [0, 3, 4, 5], [2, 7, 8, 9]]
+    assert batch.batch_size == 3 and batch.grid is grid
+    assert [tuple(b.shape) for b in batch.boxes] == [(0, 5), (2, 5), (1, 5)]
+    assert [m.index for m in batch.meta] == [0, 1, 2]
+    other = dataclasses.replace(samples[0], grid=grid.with_region(NEAR_RANGE))
     with pytest.raises(DataError, match="grids"):
         collate([samples[0], other])
 
@@ -235,21 +245,21 @@ def test_batch_survives_lightning_transfer(source, labels):
     dm.setup("fit")
     batch = next(iter(dm.val_dataloader()))
     moved = move_data_to_device(batch, torch.device("cpu"))
-    assert moved["grid"] == batch["grid"] and torch.equal(moved["voxels"], batch["voxels"])
-    assert isinstance(moved["gt"][0], Boxes)
+    assert moved.grid == batch.grid and torch.equal(moved.voxels, batch.voxels)
+    assert isinstance(moved.gt[0], Boxes)
 
 
 def test_ray_drop_only_in_training_and_seeded(source, labels):
     ds = SweepDataset(source, [("log_a", 4)], SMALL_GRID, labels=labels, ray_drop=RayDrop(),
                       seed=3)
     plain = SweepDataset(source, [("log_a", 4)], SMALL_GRID, labels=labels)
-    full = len(plain[0]["voxels"])
-    sizes = {len(ds[(epoch, 0)]["voxels"]) for epoch in range(12)}
+    full = len(plain[0].voxels)
+    sizes = {len(ds[(epoch, 0)].voxels) for epoch in range(12)}
     assert max(sizes) <= full and min(sizes) < full and len(sizes) > 2
     # Same (seed, epoch, sample) → the same voxels; a fresh dataset agrees.
     again = SweepDataset(source, [("log_a", 4)], SMALL_GRID, labels=labels, ray_drop=RayDrop(),
                          seed=3)
-    assert torch.equal(ds[(5, 0)]["voxels"], again[(5, 0)]["voxels"])
+    assert torch.equal(ds[(5, 0)].voxels, again[(5, 0)].voxels)
 
 
 def test_deterministic_across_worker_counts_and_epochs(source, labels):
@@ -259,7 +269,7 @@ def test_deterministic_across_worker_counts_and_epochs(source, labels):
         loader = dm.train_dataloader()
         out = []
         for _ in range(n):
-            out.append([(tuple((m["log_id"], m["index"]) for m in b["meta"]), b["voxels"])
+            out.append([(tuple((m.log_id, m.index) for m in b.meta), b.voxels)
                         for b in loader])
         return out
 
@@ -327,7 +337,7 @@ def test_full_range_default_grid_shape(source, labels):
     dm.setup("fit")
     batch = next(iter(dm.train_dataloader()))
     check_contract(batch, VoxelGrid(), 2)
-    assert batch["grid"].shape == (175, 512, 512) and batch["grid"].region == FULL_RANGE
+    assert batch.grid.shape == (175, 512, 512) and batch.grid.region == FULL_RANGE
 
 
 # ------------------------------------------------------------------------- the synthetic source
@@ -355,15 +365,15 @@ def test_synthetic_source_batches_obey_the_contract(tmp_path):
                           batch_size=2, num_workers=1)
     dm.setup("fit")
     train = list(dm.train_dataloader())
-    assert [b["batch_size"] for b in train] == [2, 1]
+    assert [b.batch_size for b in train] == [2, 1]
     near = VoxelGrid().with_region(NEAR_RANGE)
     for b in train:
-        check_contract(b, near, b["batch_size"])
-        assert sum(int(i.sum()) for i in b["ignore"]) <= b["batch_size"]
+        check_contract(b, near, b.batch_size)
+        assert sum(int(i.sum()) for i in b.ignore) <= b.batch_size
     val = list(dm.val_dataloader())
     check_contract(val[0], VoxelGrid(), 2)
-    assert all(isinstance(g, Boxes) for g in val[0]["gt"])
-    dense = densify(val[0]["voxels"], 2, VoxelGrid())
+    assert all(isinstance(g, Boxes) for g in val[0].gt)
+    dense = densify(val[0].voxels, 2, VoxelGrid())
     assert dense.shape == (2, 175, 512, 512)
     # The ground (z ≈ 0 → height bin 7) is the most occupied bin of the current sweep.
     per_bin = dense[:, :35].sum(dim=(0, 2, 3))

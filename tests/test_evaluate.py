@@ -221,7 +221,7 @@ def test_datamodule_validation_targets_follow_the_rule():
                           evaluated_gt=only_cars)[0]
     frame = source.frame("synth-000", 1)
     expect = only_cars.targets(frame).crop(grid.region)
-    assert sample["gt"] == expect and (expect.ignore == (expect.label != "vehicle")).all()
+    assert sample.gt == expect and (expect.ignore == (expect.label != "vehicle")).all()
 
 
 # -- the real Argoverse 2 log ------------------------------------------------------------------

@@ -12,10 +12,10 @@ from oyster import Boxes, ConfigError, Region
 from oyster.geometry import points_in_boxes
 from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS, FINAL, SEED
 from oyster.selftrain.experiments import plan
-from oyster.selftrain.steps import initial_region, step_seed
 from oyster.selftrain.report import csv_text, markdown_tables
 from oyster.selftrain.settings import PRESETS, SelfTrainSettings, coerce_settings
 from oyster.selftrain.state import RunDir, changed_keys, fingerprint, flatten
+from oyster.selftrain.steps import initial_region, step_seed
 
 
 # -- settings and schedules -----------------------------------------------------------------

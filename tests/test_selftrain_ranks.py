@@ -9,7 +9,6 @@ import time
 
 import pytest
 
-from oyster.errors import ConfigError
 from oyster.selftrain.config import split_overrides
 from oyster.selftrain.ranks import (
     RankWaitError,

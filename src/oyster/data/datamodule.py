@@ -3,8 +3,15 @@
 One sample is one frame of a log: its sweep and the previous ``grid.num_sweeps - 1`` sweeps, ray
 dropped (training only) each in its own ego frame, moved into the current ego frame, voxelised into
 sparse occupied-voxel indices; plus the pseudo-label targets of that frame from a
-:class:`~oyster.labelstore.LabelStore`, cropped to the grid's region. The batch layout (the contract
-with :mod:`oyster.models`) is documented in ``docs/pipeline.md`` and in :func:`collate`.
+:class:`~oyster.labelstore.LabelStore`, cropped to the grid's region. The batch is a typed
+:class:`~oyster.data.batch.SweepBatch` (the contract with :mod:`oyster.models`, documented in
+``docs/pipeline.md`` and in :mod:`oyster.data.batch`).
+
+Two data paths give the same batches: by default the loader workers do all of the above with numpy
+(the reference); with ``device_transforms=True`` the workers only read (points, beams, poses,
+targets, and the ray-drop draws of the seeded generator) and the stacking, ray dropping and
+voxelising run as torch ops on the batch's device in
+:meth:`OysterDataModule.on_after_batch_transfer` (:mod:`oyster.data.device`).
 
 Determinism: the random generator of a training sample is seeded with ``(seed, epoch, crc32(log_id),
 frame index)``; the epoch travels with the index from the sampler (:class:`EpochSampler`), so the
@@ -24,9 +31,17 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from oyster.data.raydrop import RayDrop
+from oyster.data.batch import (
+    PointsBatch,
+    PointsSample,
+    Sample,
+    SampleMeta,
+    SweepBatch,
+    collate,
+)
+from oyster.data.raydrop import RayDrop, RayDropParams
 from oyster.data.sources import Source, SourceSpec, build_source
-from oyster.data.sweeps import stack_sweeps, sweep_indices
+from oyster.data.sweeps import ego_from_past, preimage_bounds, stack_sweeps, sweep_indices
 from oyster.data.voxelize import VoxelGrid, voxelize
 from oyster.errors import ConfigError, DataError
 from oyster.groundtruth import PAPER_GROUND_TRUTH, EvaluatedGroundTruth
@@ -69,9 +84,9 @@ class SweepDataset(Dataset):
         source: a :class:`Source`, or a :class:`SourceSpec` (built on first use).
         samples: the ``(log_id, frame index)`` pairs, in dataset order.
         grid: the voxel grid (its region is the one cropped to: near range in round-0 training).
-        labels: LabelStore directory, or None (no targets: ``"boxes"`` empty).
+        labels: LabelStore directory, or None (no targets: ``boxes`` empty).
         labels_required: raise ``DataError`` when a log is missing from the store (training); else
-            such samples get empty targets and ``meta["has_labels"] = False``.
+            such samples get empty targets and ``meta.has_labels = False``.
         ray_drop: augmentation settings, or None for none (evaluation, prediction).
         with_gt: put the source's ground truth in the sample (validation only, never training),
             with ``ignore`` set by ``evaluated_gt`` on the boxes that do not count.
@@ -82,6 +97,8 @@ class SweepDataset(Dataset):
             for ``num_sweeps`` consecutive samples).
         spec: the spec ``source`` was built from, if any: when the dataset is pickled (spawned
             workers) the source is left out and rebuilt from it.
+        device_transforms: give :class:`PointsSample` s (raw sweeps and ray-drop draws, stacked
+            and voxelised later on the batch's device) instead of voxelised :class:`Sample` s.
 
     ``dataset[i]`` takes an int or an ``(epoch, i)`` pair (from :class:`EpochSampler`).
     """
@@ -99,8 +116,10 @@ class SweepDataset(Dataset):
         cache_frames: int = 16,
         spec: SourceSpec | None = None,
         evaluated_gt: EvaluatedGroundTruth = PAPER_GROUND_TRUTH,
+        device_transforms: bool = False,
     ) -> None:
         self.samples = [(str(log), int(i)) for log, i in samples]
+        self.device_transforms = bool(device_transforms)
         self.grid = grid
         self.labels = None if labels is None else str(labels)
         self.labels_required = labels_required
@@ -168,7 +187,7 @@ class SweepDataset(Dataset):
                     )
                 self._label_cache[log_id] = None
             else:
-                indices = self._store.metadata(log_id)["frame_indices"]
+                indices = self._store.info(log_id).frame_indices
                 per_frame = self._store.read(log_id)
                 self._label_cache[log_id] = {int(i): b for i, b in zip(indices, per_frame,
                                                                        strict=True)}
@@ -189,30 +208,14 @@ class SweepDataset(Dataset):
         return boxes
 
     # -- one sample ------------------------------------------------------------------------------
-    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+    def __getitem__(self, key: int | tuple[int, int]) -> Sample | PointsSample:
         epoch, idx = (0, key) if isinstance(key, (int, np.integer)) else key
         log_id, index = self.samples[int(idx)]
         frames = [None if i is None else self._frame(log_id, i)
                   for i in sweep_indices(index, self.grid.num_sweeps)]
         current = frames[0]
-        sweeps = stack_sweeps(frames)
-        if self.ray_drop is not None:
-            # Ray dropping is per point, so dropping only the points that land in the grid gives
-            # the same voxels as dropping whole sweeps, for about half the work. Each sweep is
-            # dropped in its own ego frame (the sensor's angles).
-            rng = sample_rng(self.seed, epoch, log_id, index)
-            drop = self.ray_drop
-            params = drop.sample(rng)
-            for k, f in enumerate(frames):
-                if f is None:
-                    continue
-                if drop.per_sweep and k > 0:
-                    params = drop.sample(rng)
-                idx = np.flatnonzero(self.grid.contains(sweeps[k]))
-                keep = drop.keep_mask(f.points[idx], f.beam[idx], params,
-                                      f.meta.get("sensor_height"))
-                sweeps[k] = sweeps[k][idx[keep]]
-        voxels = voxelize(sweeps, self.grid)
+        assert current is not None
+        draws = self._draws(frames, epoch, log_id, index)
 
         region = self.grid.region
         labels = self._targets(log_id, index)
@@ -221,51 +224,114 @@ class SweepDataset(Dataset):
         gt = None
         if self.with_gt and current.gt is not None:
             gt = self.evaluated_gt.targets(current).crop(region)
-        return {
-            "voxels": torch.from_numpy(voxels),
+        common = {
             "boxes": torch.from_numpy(np.ascontiguousarray(targets.bev, dtype=np.float32)),
             "ignore": torch.from_numpy(np.ascontiguousarray(ignore, dtype=bool)),
             "gt": gt,
             "grid": self.grid,
-            "meta": {
-                "log_id": log_id,
-                "index": index,
-                "timestamp_ns": current.timestamp_ns,
-                "has_labels": labels is not None,
-            },
+            "meta": SampleMeta(log_id=log_id, index=int(index),
+                               timestamp_ns=int(current.timestamp_ns),
+                               has_labels=labels is not None),
         }
+        if self.device_transforms:
+            return self._points_sample(frames, draws, common)
+        return Sample(voxels=torch.from_numpy(self._voxelize(frames, draws)), **common)
 
+    def _draws(self, frames: Sequence[Frame | None], epoch: int, log_id: str,
+               index: int) -> list[RayDropParams | None] | None:
+        """The ray-drop parameters of each sweep (None: missing sweep), or None without ray
+        dropping. Drawn from the sample's generator in sweep order, missing sweeps drawing
+        nothing: both data paths use these very draws."""
+        if self.ray_drop is None:
+            return None
+        drop = self.ray_drop
+        rng = sample_rng(self.seed, epoch, log_id, index)
+        params = drop.sample(rng)
+        out: list[RayDropParams | None] = []
+        for k, f in enumerate(frames):
+            if f is None:
+                out.append(None)
+                continue
+            if drop.per_sweep and k > 0:
+                params = drop.sample(rng)
+            out.append(params)
+        return out
 
-def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Batch samples of :class:`SweepDataset` (the batch contract of ``docs/pipeline.md``).
+    def _sensor_height(self, frame: Frame) -> float:
+        h = frame.meta.get("sensor_height")
+        if h is None:
+            h = self.ray_drop.sensor_height if self.ray_drop is not None else 0.0
+        return float(h)
 
-    Returns a dict:
-        ``voxels``: ``(K, 4) int64`` ``[sample, channel, row, col]`` occupied voxels;
-        ``batch_size``: int B;
-        ``grid``: the :class:`VoxelGrid` of every sample;
-        ``boxes``: B tensors ``(M_b, 5) float32`` targets ``[x, y, l, w, yaw]`` in the ego frame;
-        ``ignore``: B tensors ``(M_b,) bool`` (True: neither positive nor negative);
-        ``gt``: B ground-truth ``Boxes`` or None;
-        ``meta``: B dicts ``{log_id, index, timestamp_ns, has_labels}``.
-    """
-    if not samples:
-        raise ValueError("collate: empty batch")
-    grid = samples[0]["grid"]
-    if any(s["grid"] != grid for s in samples):
-        raise DataError("collate: samples with different voxel grids cannot share a batch")
-    parts = []
-    for b, s in enumerate(samples):
-        v = s["voxels"]
-        parts.append(torch.cat([torch.full((len(v), 1), b, dtype=torch.int64), v], dim=1))
-    return {
-        "voxels": torch.cat(parts, dim=0),
-        "batch_size": len(samples),
-        "grid": grid,
-        "boxes": [s["boxes"] for s in samples],
-        "ignore": [s["ignore"] for s in samples],
-        "gt": [s["gt"] for s in samples],
-        "meta": [s["meta"] for s in samples],
-    }
+    def _voxelize(self, frames: Sequence[Frame | None],
+                  draws: Sequence[RayDropParams | None] | None) -> np.ndarray:
+        """The CPU path: stack, ray drop and voxelise one sample → ``(K, 3) int64``."""
+        sweeps = stack_sweeps(frames)
+        if draws is not None:
+            # Ray dropping is per point, so dropping only the points that land in the grid gives
+            # the same voxels as dropping whole sweeps, for about half the work. Each sweep is
+            # dropped in its own ego frame (the sensor's angles).
+            drop = self.ray_drop
+            assert drop is not None
+            for k, f in enumerate(frames):
+                if f is None:
+                    continue
+                idx = np.flatnonzero(self.grid.contains(sweeps[k]))
+                keep = drop.keep_mask(f.points[idx], f.beam[idx], draws[k],
+                                      f.meta.get("sensor_height"))
+                sweeps[k] = sweeps[k][idx[keep]]
+        return voxelize(sweeps, self.grid)
+
+    def _points_sample(self, frames: Sequence[Frame | None],
+                       draws: Sequence[RayDropParams | None] | None,
+                       common: dict[str, Any]) -> PointsSample:
+        """The device path: the raw sweeps (less the points that cannot reach the grid), their
+        transforms, sensor heights and ray-drop draws; no stacking, dropping or voxelising."""
+        current = frames[0]
+        assert current is not None
+        s = len(frames)
+        grid, r = self.grid, self.grid.region
+        lo, hi = (r.x_min, r.y_min, grid.z_min), (r.x_max, r.y_max, grid.z_max)
+        transforms = np.tile(np.eye(4), (s, 1, 1))
+        heights = np.zeros(s, dtype=np.float64)
+        counts = np.zeros(s, dtype=np.int64)
+        points, beams = [], []
+        for k, f in enumerate(frames):
+            if f is None:
+                continue
+            if k > 0:
+                transforms[k] = ego_from_past(current.pose, f.pose)
+            heights[k] = self._sensor_height(f)
+            # Leave out the points that cannot land in the grid (exact: a box holding the
+            # grid's preimage), which roughly halves what goes to the device. Six float32
+            # comparisons per point: the only per-point work of this path's workers.
+            pts = np.asarray(f.points, dtype=np.float32)[:, :3]
+            b_lo, b_hi = preimage_bounds(transforms[k], lo, hi)
+            keep = np.ones(len(pts), dtype=bool)
+            for c in range(3):  # per column: 8x faster than np.all over a 3-wide axis
+                col = pts[:, c]
+                keep &= col >= np.float32(b_lo[c])
+                keep &= col <= np.float32(b_hi[c])
+            points.append(pts[keep])
+            beams.append(np.asarray(f.beam, dtype=np.int16)[keep])
+            counts[k] = len(points[-1])
+        points = np.concatenate(points)
+        beam = np.concatenate(beams)
+        drop = None
+        if draws is not None:
+            identity = RayDropParams().as_tuple()
+            drop = torch.tensor([identity if d is None else d.as_tuple() for d in draws],
+                                dtype=torch.int64)
+        return PointsSample(
+            points=torch.from_numpy(np.ascontiguousarray(points)),
+            beam=torch.from_numpy(np.ascontiguousarray(beam)),
+            counts=torch.from_numpy(counts),
+            transforms=torch.from_numpy(transforms),
+            sensor_height=torch.from_numpy(heights),
+            drop=drop,
+            min_norm=self.ray_drop.min_norm if self.ray_drop is not None else 0.1,
+            **common,
+        )
 
 
 class EpochSampler(Sampler):
@@ -321,6 +387,10 @@ class OysterDataModule(L.LightningDataModule):
         evaluated_gt: which ground truth the validation/test metrics count (``classes``,
             ``min_points``); the rest is ignored. Default: the paper's rule, vehicle, pedestrian
             and cyclist boxes with at least one point (``docs/metrics.md``).
+        device_transforms: the device data path (default off: the numpy CPU path). Workers only
+            read and decode; sweep stacking, ray dropping and voxelising run as torch ops on the
+            batch's device in :meth:`on_after_batch_transfer`, with the ray-drop draws of the CPU
+            path's seeded generator, so the batches are the same voxel for voxel.
 
     No file is read in ``__init__``: the source is built and the logs counted in :meth:`setup`.
     """
@@ -343,6 +413,7 @@ class OysterDataModule(L.LightningDataModule):
         shuffle: bool = True,
         seed: int = 0,
         evaluated_gt: EvaluatedGroundTruth = PAPER_GROUND_TRUTH,
+        device_transforms: bool = False,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -367,6 +438,7 @@ class OysterDataModule(L.LightningDataModule):
         self.shuffle = shuffle
         self.seed = int(seed)
         self.evaluated_gt = EvaluatedGroundTruth.coerce(evaluated_gt)
+        self.device_transforms = bool(device_transforms)
         self._source: Source | None = None
         self.datasets: dict[str, SweepDataset] = {}
 
@@ -417,7 +489,7 @@ class OysterDataModule(L.LightningDataModule):
                     f"label store {self.labels}: no labels for training log {log!r} "
                     f"(expected file {store.path(log)}; logs present: {store.logs()[:10]})"
                 )
-            have = set(int(i) for i in store.metadata(log)["frame_indices"])
+            have = set(store.info(log).frame_indices.tolist())
             missing = [i for i in frames if i not in have]
             if missing:
                 raise DataError(
@@ -437,13 +509,14 @@ class OysterDataModule(L.LightningDataModule):
                 self.source, samples, self.train_grid,
                 labels=self.labels, labels_required=True, ray_drop=self.ray_drop,
                 with_gt=False, seed=self.seed, spec=spec,
+                device_transforms=self.device_transforms,
             )
         stride = 1 if stage == "predict" else self.frame_stride
         return SweepDataset(
             self.source, self._samples(split, stride), self.grid,
             labels=self.labels if stage != "predict" else None, labels_required=False,
             ray_drop=None, with_gt=True, seed=self.seed, spec=spec,
-            evaluated_gt=self.evaluated_gt,
+            evaluated_gt=self.evaluated_gt, device_transforms=self.device_transforms,
         )
 
     def set_training_labels(self, labels: str | os.PathLike[str],
@@ -537,3 +610,25 @@ class OysterDataModule(L.LightningDataModule):
             # With fewer logs than ranks some ranks have nothing to predict: legal here.
             self.allow_zero_length_dataloader_with_multiple_devices = True
         return self._loader("predict", sampler)
+
+    # -- the device path -------------------------------------------------------------------------
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """Stack, ray drop and voxelise a :class:`PointsBatch` on its device (device path); a
+        :class:`SweepBatch` (CPU path) passes through."""
+        if isinstance(batch, PointsBatch):
+            return batch.voxelize()
+        return batch
+
+
+__all__ = [
+    "EpochSampler",
+    "OysterDataModule",
+    "PointsBatch",
+    "PointsSample",
+    "Sample",
+    "SampleMeta",
+    "SweepBatch",
+    "SweepDataset",
+    "collate",
+    "sample_rng",
+]

@@ -28,10 +28,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oyster.errors import ConfigError
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,12 @@ class RayDropParams:
     @property
     def is_identity(self) -> bool:
         return self.beam_ratio == 1 and self.spherical_ratio == 1
+
+    def as_tuple(self) -> tuple[int, int, int, int, int, int, int]:
+        """The seven draws in field order: the row layout of the device path's ``drop`` tensor
+        (:func:`keep_mask_torch`)."""
+        return (self.beam_ratio, self.beam_offset, self.theta_resolution, self.phi_resolution,
+                self.spherical_ratio, self.theta_offset, self.phi_offset)
 
 
 def beam_keep_mask(beam: np.ndarray, ratio: int, offset: int) -> np.ndarray:
@@ -202,3 +212,56 @@ class RayDrop:
         """Drop rays from one sweep with fresh parameters; returns the kept ``(points, beam)``."""
         keep = self.keep_mask(points, beam, self.sample(rng), sensor_height)
         return np.asarray(points)[keep], np.asarray(beam)[keep]
+
+
+def keep_mask_torch(
+    points: torch.Tensor,
+    beam: torch.Tensor,
+    cloud: torch.Tensor,
+    params: torch.Tensor,
+    sensor_height: torch.Tensor,
+    min_norm: float = 0.1,
+) -> torch.Tensor:
+    """Ray dropping of many sweeps at once, as torch ops on the points' device.
+
+    The same arithmetic as :meth:`RayDrop.keep_mask` (float64 angles, the same operation order),
+    so with the same draws it keeps the same points: exactly on CPU; on CUDA ``atan2``/``acos``
+    may differ from numpy's in the last bit, which moves only a point within ~1e-16 rad of a bin
+    edge.
+
+    Args:
+        points: ``(N, 3) float32`` points, each in its own sweep's ego frame, metres.
+        beam: ``(N,)`` integer laser ids, -1 unknown (kept by beam dropping).
+        cloud: ``(N,) int64`` the sweep of each point, indexing ``params``.
+        params: ``(P, 7) int64`` one :meth:`RayDropParams.as_tuple` per sweep (drawn on the CPU
+            with the sample's generator); a row with both ratios 1 keeps every point.
+        sensor_height: ``(P,) float64`` sensor height above the ego origin per sweep, metres.
+        min_norm: points closer than this to the sensor are not spherically dropped (metres).
+
+    Returns:
+        ``(N,) bool`` on ``points.device``: the points that survive.
+    """
+    import torch
+
+    def per_point(col: int) -> torch.Tensor:  # (N,) a draw of each point's sweep
+        return params[:, col].index_select(0, cloud)
+
+    beam_ratio, beam_offset = per_point(0), per_point(1)
+    keep = (beam < 0) | ((beam.long() - beam_offset) % beam_ratio == 0)
+    sph_ratio = per_point(4)
+    p = points[:, :3].double()
+    x, y = p[:, 0], p[:, 1]
+    z = p[:, 2] - sensor_height.double().index_select(0, cloud)
+    r = torch.sqrt(x * x + y * y + z * z)
+    valid = r > 1e-9
+    theta = torch.atan2(y, x)
+    cos_phi = torch.where(valid, z / torch.where(valid, r, torch.ones_like(r)), torch.ones_like(r))
+    phi = torch.acos(cos_phi.clamp(-1.0, 1.0))
+    t_res, p_res = per_point(2), per_point(3)
+    col = torch.floor((theta + math.pi) / (2.0 * math.pi) * t_res.double()).long()
+    row = torch.floor(phi / math.pi * p_res.double()).long()
+    # theta = pi and phi = pi land on the upper edge: fold them into the last bin.
+    col = torch.minimum(col.clamp(min=0), t_res - 1)
+    row = torch.minimum(row.clamp(min=0), p_res - 1)
+    on_grid = ((col - per_point(5)) % sph_ratio == 0) & ((row - per_point(6)) % sph_ratio == 0)
+    return keep & ((r <= min_norm) | on_grid)

@@ -13,12 +13,16 @@ the missing past sweeps are empty (no padding by repetition: a repeated sweep wo
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oyster.errors import DataError
 from oyster.geometry.transforms import invert_rigid, transform_points
 from oyster.structures import Frame
+
+if TYPE_CHECKING:
+    import torch
 
 
 def sweep_indices(index: int, num_sweeps: int) -> list[int | None]:
@@ -40,6 +44,31 @@ def ego_from_past(current_pose: np.ndarray, past_pose: np.ndarray) -> np.ndarray
 def apply_pose(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``(N, 3) float32`` points moved by a ``(4, 4)`` pose, computed in float64."""
     return transform_points(pose, np.asarray(points, dtype=np.float32))
+
+
+def preimage_bounds(
+    transform: np.ndarray, lo: Sequence[float], hi: Sequence[float], margin: float = 1e-3
+) -> tuple[np.ndarray, np.ndarray]:
+    """An axis-aligned box, in a past ego frame, holding every point that ``transform`` moves
+    into the box ``[lo, hi]`` of the current ego frame.
+
+    The preimage of a box under a rigid motion is the convex hull of its 8 moved-back corners, so
+    their axis-aligned bounds contain it; ``margin`` (metres) covers float32 rounding. Points
+    outside can be left out before stacking without changing any voxel.
+
+    Args:
+        transform: ``(4, 4) float64`` ``ego_t_from_ego_{t-k}``.
+        lo, hi: ``(3,)`` the box's lower and upper corner in the current ego frame, metres.
+        margin: grown on every side, metres.
+
+    Returns:
+        ``(lo, hi)``: ``(3,) float64`` corners in the past ego frame.
+    """
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    corners = np.stack(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"), -1).reshape(-1, 3)
+    back = transform_points(invert_rigid(transform), corners)
+    return back.min(axis=0) - margin, back.max(axis=0) + margin
 
 
 def stack_sweeps(
@@ -78,4 +107,39 @@ def stack_sweeps(
             out.append(np.ascontiguousarray(pts, dtype=np.float32))
         else:
             out.append(apply_pose(ego_from_past(current.pose, frame.pose), pts))
+    return out
+
+
+def apply_poses_torch(
+    transforms: torch.Tensor, points: torch.Tensor, cloud: torch.Tensor
+) -> torch.Tensor:
+    """Move many sweeps at once, each by its own pose, as torch ops on the points' device.
+
+    The arithmetic of :func:`oyster.geometry.transforms.transform_points` (float64, one multiply
+    and one add per term, in the same order, no fused multiply-add), so the float32 results are
+    identical to :func:`stack_sweeps`', on CPU and on CUDA.
+
+    Args:
+        transforms: ``(P, 4, 4) float64`` ``ego_t_from_ego_{t-k}`` per sweep (identity for the
+            current sweep).
+        points: ``(N, 3) float32`` points, each in its own sweep's ego frame, metres.
+        cloud: ``(N,) int64`` the sweep of each point, indexing ``transforms``.
+
+    Returns:
+        ``(N, 3) float32`` points in the current ego frame.
+    """
+    import torch
+
+    t = transforms.double()
+    cols = [points[:, c].double() for c in range(3)]
+    out = torch.empty_like(points[:, :3])
+
+    def entry(r: int, c: int) -> torch.Tensor:  # (N,) the entry of each point's transform
+        return t[:, r, c].index_select(0, cloud)
+
+    for r in range(3):  # the 3 x 4 matrix entries, not the points
+        acc = entry(r, 3) + entry(r, 0) * cols[0]
+        for c in (1, 2):
+            acc = acc + entry(r, c) * cols[c]
+        out[:, r] = acc
     return out

@@ -1,4 +1,5 @@
-"""Binary BEV occupancy: :class:`VoxelGrid`, sparse :func:`voxelize` (numpy), :func:`densify`.
+"""Binary BEV occupancy: :class:`VoxelGrid`, sparse :func:`voxelize` (numpy) and
+:func:`voxelize_torch` (the device path), :func:`densify`.
 
 The detector's input is a ``(C, H, W)`` float32 binary image with ``C = num_sweeps * height_bins``
 channels: channel ``s * height_bins + k`` is height bin ``k`` of sweep ``s`` (``s = 0`` the current
@@ -19,11 +20,15 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oyster.errors import ConfigError, DataError
 from oyster.structures import FULL_RANGE, Region
+
+if TYPE_CHECKING:
+    import torch
 
 
 def _bins(length: float, step: float, what: str) -> int:
@@ -169,14 +174,81 @@ def voxelize(points_per_sweep: Sequence[np.ndarray], grid: VoxelGrid) -> np.ndar
     return np.stack([ch, row, col], axis=1)
 
 
-def densify(voxels, batch_size: int, grid: VoxelGrid):
+def voxelize_torch(points: torch.Tensor, cloud: torch.Tensor, grid: VoxelGrid) -> torch.Tensor:
+    """Occupied voxels of a batch of sweep stacks, as torch ops on the points' device.
+
+    The index arithmetic of :func:`voxelize` (float64, half-open cells), so each sample's voxels
+    equal ``voxelize`` of its sweeps, and the result equals the CPU path's collated ``voxels``.
+
+    Args:
+        points: ``(N, 3) float32`` points in their sample's current ego frame, metres.
+        cloud: ``(N,) int64`` ``sample * grid.num_sweeps + sweep`` of each point (sweep 0 the
+            current one).
+        grid: the voxel grid.
+
+    Returns:
+        ``(K, 4) int64`` unique ``[sample, channel, row, col]`` sorted lexicographically, on
+        ``points.device``. Points outside the grid are dropped.
+    """
+    lin, inside = linear_voxel_index_torch(points, cloud, grid)
+    return voxels_from_linear_torch(lin[inside], grid)
+
+
+def linear_voxel_index_torch(points: torch.Tensor, cloud: torch.Tensor, grid: VoxelGrid):
+    """Batch-linear voxel index of each point, and which points are in the grid (torch).
+
+    Args:
+        points: ``(N, 3) float32`` points in their sample's current ego frame, metres.
+        cloud: ``(N,) int64`` ``sample * grid.num_sweeps + sweep``.
+        grid: the voxel grid.
+
+    Returns:
+        ``lin (N,) int64`` ``((cloud * height_bins + k) * H + i) * W + j``, which is
+        ``((sample * C + channel) * H + row) * W + col`` (meaningless where not inside), and
+        ``inside (N,) bool``.
+    """
+    import torch
+
+    p = points[:, :3].double()
+    r = grid.region
+    i = torch.floor((p[:, 0] - r.x_min) / grid.bev_step)
+    j = torch.floor((p[:, 1] - r.y_min) / grid.bev_step)
+    k = torch.floor((p[:, 2] - grid.z_min) / grid.z_step)
+    _, rows, cols = grid.shape
+    nz = grid.height_bins
+    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols) & (k >= 0) & (k < nz)
+    lin = ((cloud * nz + k.long()) * rows + i.long()) * cols + j.long()
+    return lin, inside
+
+
+def voxels_from_linear_torch(lin: torch.Tensor, grid: VoxelGrid,
+                             sorted_unique: bool = False) -> torch.Tensor:
+    """``(K, 4) int64`` unique sorted ``[sample, channel, row, col]`` from ``(N,)`` linear indices
+    of :func:`linear_voxel_index_torch` (all in the grid); ``sorted_unique``: ``lin`` is already
+    sorted and free of duplicates."""
+    import torch
+
+    c, rows, cols = grid.shape
+    if not sorted_unique:
+        lin = torch.unique(lin, sorted=True)
+    plane = rows * cols
+    sample, rem = torch.div(lin, c * plane, rounding_mode="floor"), lin % (c * plane)
+    ch, rem = torch.div(rem, plane, rounding_mode="floor"), rem % plane
+    row, col = torch.div(rem, cols, rounding_mode="floor"), rem % cols
+    return torch.stack([sample, ch, row, col], dim=1)
+
+
+def densify(voxels, batch_size: int, grid: VoxelGrid, channels_last: bool = False):
     """Dense binary BEV images from occupied-voxel indices, on the voxels' device.
 
     Args:
         voxels: ``(K, 4) int64`` torch tensor ``[sample, channel, row, col]`` (the batch's
-            ``"voxels"``).
+            ``voxels``).
         batch_size: B.
         grid: the voxel grid of the batch.
+        channels_last: lay the result out as ``torch.channels_last`` (NHWC in memory), which
+            cuDNN's fastest mixed-precision convolutions want; built in that layout directly, no
+            copy. The values are the same.
 
     Returns:
         ``(B, C, H, W) float32`` tensor on ``voxels.device``, 1 where a voxel is occupied, else 0.
@@ -187,6 +259,11 @@ def densify(voxels, batch_size: int, grid: VoxelGrid):
     out = torch.zeros(batch_size * c * h * w, dtype=torch.float32, device=voxels.device)
     if voxels.numel():
         v = voxels.long()
-        lin = ((v[:, 0] * c + v[:, 1]) * h + v[:, 2]) * w + v[:, 3]
+        if channels_last:
+            lin = ((v[:, 0] * h + v[:, 2]) * w + v[:, 3]) * c + v[:, 1]
+        else:
+            lin = ((v[:, 0] * c + v[:, 1]) * h + v[:, 2]) * w + v[:, 3]
         out[lin] = 1.0
+    if channels_last:
+        return out.view(batch_size, h, w, c).permute(0, 3, 1, 2)
     return out.view(batch_size, c, h, w)

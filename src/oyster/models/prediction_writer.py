@@ -1,10 +1,11 @@
 """``PredictionWriter``: a Lightning callback that stores ``predict`` outputs in a LabelStore.
 
 ``DetectorModule.predict_step`` returns one :class:`oyster.Boxes` (with ``score``) per frame, in
-the order of ``batch["meta"]``. The writer keeps the boxes scoring at least ``score_threshold``
-(0.4: the paper's pseudo-label threshold, applied after NMS) and, when prediction ends, writes one
-file per log with :meth:`oyster.labelstore.LabelStore.write` (atomic). Under DDP each rank
-predicts whole logs (:class:`oyster.data.sharding.LogShardSampler`) and writes their files itself:
+the order of ``batch.meta`` (:class:`oyster.data.batch.SampleMeta` values). The writer keeps the
+boxes scoring at least ``score_threshold`` (0.4: the paper's pseudo-label threshold, applied after
+NMS) and, when prediction ends, writes one file per log with
+:meth:`oyster.labelstore.LabelStore.write` (atomic). Under DDP each rank predicts whole logs
+(:class:`oyster.data.sharding.LogShardSampler`) and writes their files itself:
 no boxes are gathered. In ``teardown`` (which every rank runs, also one that had no frames and so
 skipped the predict hooks) the ranks exchange the ids of the logs they wrote: that waits until
 every rank's files exist, and refuses a log written by two ranks (a data module that split a log
@@ -78,14 +79,13 @@ class PredictionWriter(Callback):
         batch_idx: int,
         dataloader_idx: int = 0,
     ) -> None:
-        meta = batch["meta"]
+        # A SweepBatch, or a PointsBatch (device path) when no transfer hook ran: both have meta.
+        meta = batch.meta
         if len(outputs) != len(meta):
             raise RuntimeError(f"predict_step returned {len(outputs)} frames for {len(meta)} metas")
         for m, boxes in zip(meta, outputs, strict=True):
             keep = boxes[boxes.score >= self.score_threshold] if len(boxes) else boxes
-            self._frames.setdefault(str(m["log_id"]), {})[int(m["index"])] = (
-                int(m["timestamp_ns"]), keep,
-            )
+            self._frames.setdefault(str(m.log_id), {})[int(m.index)] = (int(m.timestamp_ns), keep)
 
     def on_predict_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         from oyster.labelstore import LabelStore

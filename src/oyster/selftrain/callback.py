@@ -106,8 +106,7 @@ class SelfTrainingCallback(Callback):
             # no_grad rather than inference_mode: training goes on with these modules afterwards.
             with torch.no_grad():
                 for i, batch in enumerate(dm.predict_dataloader()):
-                    batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
-                    batch = pl_module.on_after_batch_transfer(batch, 0)
+                    batch = dm.on_after_batch_transfer(batch.to(pl_module.device), 0)
                     writer.on_predict_batch_end(trainer, pl_module,
                                                 pl_module.predict_step(batch, i), batch, i)
         finally:

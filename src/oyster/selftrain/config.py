@@ -43,10 +43,8 @@ def _quiet_cli(cls: type, args: Mapping[str, Any] | Sequence[str]) -> Any:
 
     with warnings.catch_warnings():
         # LightningCLI warns when a program given `args` also has command-line arguments (ours
-        # are the selftrain options); and DetectorModule overrides the batch transfer hooks.
+        # are the selftrain options).
         warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter.*")
-        warnings.filterwarnings("ignore", message=".*You have overridden `(transfer_batch_to_"
-                                "device|on_after_batch_transfer)`.*")
         return cls(args=dict(args) if isinstance(args, Mapping) else list(args), **_cli_kwargs())
 
 
