@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from oyster.data.batch import Sample, SampleMeta
 from oyster.data.datamodule import collate
 from oyster.data.voxelize import VoxelGrid, voxelize
 from oyster.errors import ConfigError
@@ -43,22 +44,22 @@ def box_points(boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate(parts).astype(np.float32)
 
 
-def make_samples(frames=FRAMES, grid=GRID, log_id="log-a") -> list[dict]:
+def make_samples(frames=FRAMES, grid=GRID, log_id="log-a") -> list[Sample]:
     rng = np.random.default_rng(0)
     return [
-        {
-            "voxels": torch.from_numpy(voxelize([box_points(f, rng)], grid)),
-            "boxes": torch.from_numpy(f),
-            "ignore": torch.zeros(len(f), dtype=torch.bool),
-            "gt": Boxes.from_bev(f),
-            "grid": grid,
-            "meta": {"log_id": log_id, "index": i, "timestamp_ns": 1000 * i},
-        }
+        Sample(
+            voxels=torch.from_numpy(voxelize([box_points(f, rng)], grid)),
+            boxes=torch.from_numpy(f),
+            ignore=torch.zeros(len(f), dtype=torch.bool),
+            gt=Boxes.from_bev(f),
+            grid=grid,
+            meta=SampleMeta(log_id=log_id, index=i, timestamp_ns=1000 * i),
+        )
         for i, f in enumerate(frames)
     ]
 
 
-def loader(samples: list[dict], batch_size: int = 2) -> DataLoader:
+def loader(samples: list[Sample], batch_size: int = 2) -> DataLoader:
     return DataLoader(samples, batch_size=batch_size, collate_fn=collate)
 
 
@@ -76,7 +77,7 @@ def _one_thread_and_quiet():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*(overridden|does not have many workers|"
+        warnings.filterwarnings("ignore", message=".*(does not have many workers|"
                                 "LeafSpec|litlogger).*")
         yield
     torch.set_num_threads(threads)
@@ -87,17 +88,17 @@ def test_densify_on_the_device_and_plain_hparams() -> None:
     assert model.network.in_channels == 35
     batch = collate(make_samples())
     moved = model.transfer_batch_to_device(batch, torch.device("cpu"), 0)
-    assert moved["grid"] is GRID and moved["gt"] is batch["gt"]
-    out = model.on_after_batch_transfer(moved, 0)
-    assert out["bev"].shape == (2, 35, 64, 64) and out["bev"].dtype == torch.float32
-    v = batch["voxels"]
-    assert out["bev"][v[:, 0], v[:, 1], v[:, 2], v[:, 3]].eq(1).all()
-    assert int(out["bev"].sum()) == len(v)
+    assert moved.grid is GRID and moved.gt is batch.gt
+    out = model.prepare_batch(moved)
+    assert out.bev.shape == (2, 35, 64, 64) and out.bev.dtype == torch.float32
+    v = batch.voxels
+    assert out.bev[v[:, 0], v[:, 1], v[:, 2], v[:, 3]].eq(1).all()
+    assert int(out.bev.sum()) == len(v)
     hp = dict(model.hparams)
     assert hp["grid"]["region"] == [0.0, 20.0, -10.0, 10.0] and hp["network"]["in_channels"] == 35
     other = VoxelGrid(region=GRID.region, bev_step=0.3125, num_sweeps=2)
     with pytest.raises(ConfigError, match="70 channels"):
-        model.on_after_batch_transfer(collate(make_samples(grid=other)), 0)
+        model.prepare_batch(collate(make_samples(grid=other)))
 
 
 def test_constructor_errors_name_the_field() -> None:
@@ -112,11 +113,11 @@ def test_constructor_errors_name_the_field() -> None:
 def test_overfits_two_frames_and_detects_their_boxes() -> None:
     torch.manual_seed(0)
     model = DetectorModule(network=TINY, grid=GRID, lr=0.02)
-    batch = model.on_after_batch_transfer(collate(make_samples()), 0)
+    batch = model.prepare_batch(collate(make_samples()))
     optimizer = model.configure_optimizers()
     first = None
     for _ in range(150):
-        cls, reg = model(batch["bev"])
+        cls, reg = model(batch.bev)
         losses, targets = model.compute_losses(cls, reg, batch)
         if first is None:
             first = {k: float(v.detach()) for k, v in losses.items()}
@@ -126,7 +127,7 @@ def test_overfits_two_frames_and_detects_their_boxes() -> None:
     assert targets.num_positives == 5
     model.eval()
     with torch.no_grad():
-        cls, reg = model(batch["bev"])
+        cls, reg = model(batch.bev)
         losses, _ = model.compute_losses(cls, reg, batch)
         detections = model.detect(cls, reg, GRID)
     assert first["loss"] > 2.0
@@ -217,8 +218,8 @@ def test_same_seed_same_losses() -> None:
     for _ in range(2):
         torch.manual_seed(1)
         model = DetectorModule(network=TINY, grid=GRID, target_seed=3)
-        b = model.on_after_batch_transfer(batch, 0)
-        cls, reg = model(b["bev"])
+        b = model.prepare_batch(batch)
+        cls, reg = model(b.bev)
         losses, targets = model.compute_losses(cls, reg, b)
         out.append((float(losses["loss"].detach()), targets.pos_index.clone()))
     assert out[0][0] == out[1][0] and torch.equal(out[0][1], out[1][1])
@@ -227,14 +228,14 @@ def test_same_seed_same_losses() -> None:
 class _TwoLogs(L.LightningDataModule):
     """Predict loader giving each rank whole logs, as OysterDataModule's does under DDP."""
 
-    def __init__(self, samples: list[dict]) -> None:
+    def __init__(self, samples: list[Sample]) -> None:
         super().__init__()
         self.samples = samples
 
     def predict_dataloader(self) -> DataLoader:
         from oyster.data.sharding import LogShardSampler
 
-        keys = [(s["meta"]["log_id"], s["meta"]["index"]) for s in self.samples]
+        keys = [(s.meta.log_id, s.meta.index) for s in self.samples]
         sampler = LogShardSampler(keys, self.trainer.world_size, self.trainer.global_rank)
         return DataLoader(self.samples, batch_size=1, collate_fn=collate, sampler=sampler)
 
@@ -252,3 +253,52 @@ def test_prediction_writer_each_rank_writes_its_own_logs_under_ddp(tmp_path) -> 
     assert store.logs() == ["log-a", "log-b"]
     assert [len(b) for b in store.read("log-a")] == [5, 5]
     assert [len(b) for b in store.read("log-b")] == [5, 5]
+
+
+def test_channels_last_gives_the_same_outputs_and_losses() -> None:
+    batch = collate(make_samples())
+    out = {}
+    for cl in (False, True):
+        torch.manual_seed(4)
+        model = DetectorModule(network=TINY, grid=GRID, channels_last=cl, target_seed=1)
+        b = model.prepare_batch(batch)
+        assert b.bev.is_contiguous(memory_format=torch.channels_last) == cl
+        cls, reg = model(b.bev)
+        losses, _ = model.compute_losses(cls, reg, b)
+        out[cl] = (cls.detach(), reg.detach(), float(losses["loss"].detach()))
+    assert model.hparams["channels_last"] is True
+    assert torch.allclose(out[False][0], out[True][0], atol=1e-5)
+    assert torch.allclose(out[False][1], out[True][1], atol=1e-5)
+    assert out[False][2] == pytest.approx(out[True][2], rel=1e-5)
+
+
+def test_bf16_mixed_precision_fit_and_predict(tmp_path) -> None:
+    # trainer.precision="bf16-mixed": the network under bf16 autocast, losses and boxes float32.
+    torch.manual_seed(0)
+    model = DetectorModule(network=TINY, grid=GRID, channels_last=True)
+    t = trainer(tmp_path, max_steps=3, precision="bf16-mixed")
+    t.fit(model, loader(make_samples()))
+    assert torch.isfinite(t.callback_metrics["train/loss"])
+    out = trainer(tmp_path, precision="bf16-mixed").predict(model, loader(make_samples()))
+    assert all(b.bev.dtype == np.float32 and len(b) > 0 for batch in out for b in batch)
+
+
+def test_network_class_path_is_a_registered_name_or_a_module_class_never_silently_replaced():
+    from oyster.errors import ConfigError
+    from oyster.models.detector import _build_network
+    from oyster.models.network import Detector
+
+    small = {"stem_channels": 8, "stem_layers": 1, "stage_blocks": [1, 1, 1],
+             "stage_widths": [8, 8, 8], "fpn_channels": 8, "cls_channels": 8,
+             "reg_channels": 8, "head_layers": 1}
+    net = _build_network({"class_path": "pixor", "init_args": small}, channels=6)
+    assert isinstance(net, Detector) and net.in_channels == 6
+    assert isinstance(_build_network(small, channels=6), Detector)  # no class_path: pixor
+    with pytest.raises(ConfigError, match="not a registered detector"):
+        _build_network({"class_path": "pixr", "init_args": small}, channels=6)
+    with pytest.raises(ConfigError, match="is not a torch.nn.Module class"):
+        _build_network({"class_path": "collections.OrderedDict"}, channels=6)
+    with pytest.raises(ConfigError, match=r"unknown parameter.*'in_channels'"):
+        _build_network({"class_path": "torch.nn.ReLU"}, channels=6)
+    with pytest.raises(ConfigError, match=r"unknown parameter.*'stem_chanels'.*stem_channels"):
+        _build_network({**small, "stem_chanels": 4}, channels=6)

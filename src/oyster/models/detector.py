@@ -1,9 +1,10 @@
 """``DetectorModule``: the LightningModule around :class:`~oyster.models.network.Detector`.
 
 It owns what the network does not: densifying the sparse batch on the device, target assignment,
-the losses, the optimiser, decoding, validation metrics and the checkpoint checks. The batch layout
-it consumes is the data pipeline's contract (``docs/detector.md``,
-``oyster.data.datamodule.collate``).
+the losses, the optimiser, decoding, validation metrics and the checkpoint checks. The batch it
+consumes is the data pipeline's typed :class:`~oyster.data.batch.SweepBatch` (``docs/detector.md``,
+:mod:`oyster.data.batch`); Lightning's default transfer moves it (``SweepBatch.to``), so no batch
+hook is overridden, and every step densifies it with :meth:`DetectorModule.prepare_batch`.
 
 * ``training_step``: focal (positive + negative parts) + ``rgiou_weight`` × mean RGIoU over the
   positives.
@@ -26,8 +27,9 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.fabric.utilities.apply_func import move_data_to_device
+from torch import nn
 
+from oyster.data.batch import PointsBatch, SweepBatch
 from oyster.data.voxelize import VoxelGrid, densify
 from oyster.errors import ConfigError
 from oyster.models.decode import decode_detections, regression_to_boxes
@@ -35,6 +37,7 @@ from oyster.models.grid import OutputGrid
 from oyster.models.losses import focal_loss, rgiou_loss
 from oyster.models.network import Detector
 from oyster.models.targets import Targets, assign_targets
+from oyster.registry import check_arguments
 from oyster.structures import Boxes, Region
 
 
@@ -87,6 +90,14 @@ class DetectorModule(L.LightningModule):
         target_seed: seed of the random positive choice of target assignment.
         metrics: keyword arguments of :class:`oyster.metrics.DetectionMetrics` (default: its
             defaults, evaluated over the batch grid's region).
+        channels_last: keep the network's weights and the dense input in ``torch.channels_last``
+            memory layout (NHWC), which cuDNN's fastest convolutions want, above all with
+            ``trainer.precision: bf16-mixed`` on a GPU. The numbers are the same up to the
+            convolutions' rounding; off by default (on CPU it gains nothing).
+
+    Mixed precision is the trainer's: ``trainer.precision: bf16-mixed`` runs the network under
+    bf16 autocast; the losses and the box decoding are computed in float32 whatever the network's
+    output dtype.
     """
 
     def __init__(
@@ -107,10 +118,14 @@ class DetectorModule(L.LightningModule):
         post_max: int = 100,
         target_seed: int = 0,
         metrics: dict[str, Any] | None = None,
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         self.grid = coerce_grid(grid)
         self.network = _build_network(network, self.grid.channels)
+        self.channels_last = bool(channels_last)
+        if self.channels_last:
+            self.network.to(memory_format=torch.channels_last)
         if lr <= 0 or weight_decay < 0:
             raise ConfigError(f"model.lr must be > 0 and model.weight_decay >= 0, got {lr}, "
                               f"{weight_decay}")
@@ -152,6 +167,7 @@ class DetectorModule(L.LightningModule):
                 "post_max": self.post_max,
                 "target_seed": self.target_seed,
                 "metrics": _plain(self.metrics_kwargs),
+                "channels_last": self.channels_last,
             }
         )
 
@@ -160,32 +176,33 @@ class DetectorModule(L.LightningModule):
         """``(B, C, H, W)`` BEV → ``(cls (B, 1, H/4, W/4), reg (B, 6, H/4, W/4))``."""
         return self.network(bev)
 
-    def transfer_batch_to_device(
-        self, batch: Any, device: torch.device, dataloader_idx: int
-    ) -> Any:
-        # Move only the tensors: the batch also holds the (frozen dataclass) grid, Boxes and meta,
-        # which Lightning's generic collection mover cannot rebuild.
-        if isinstance(batch, dict) and "voxels" in batch:
-            out = dict(batch)
-            for key in ("voxels", "boxes", "ignore", "bev"):
-                if out.get(key) is not None:
-                    out[key] = move_data_to_device(out[key], device)
-            return out
-        return super().transfer_batch_to_device(batch, device, dataloader_idx)
+    def prepare_batch(self, batch: SweepBatch | PointsBatch) -> SweepBatch:
+        """The batch with its dense input ``bev`` ``(B, C, H, W) float32`` on the batch's device.
 
-    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
-        # Densify on the device: the dense (B, 175, 512, 512) tensor is ~180 MB per sample.
-        if isinstance(batch, dict) and "voxels" in batch and "bev" not in batch:
-            grid = batch["grid"]
-            if grid.channels != self.network.in_channels:
-                raise ConfigError(
-                    f"the batch's voxel grid has {grid.channels} channels ({grid.num_sweeps} "
-                    f"sweeps × {grid.height_bins} height bins) but the network expects "
-                    f"{self.network.in_channels}; set model.init_args.grid to data.init_args.grid"
-                )
-            batch = dict(batch)
-            batch["bev"] = densify(batch["voxels"], int(batch["batch_size"]), grid)
-        return batch
+        Densifies ``batch.voxels`` (``oyster.data.voxelize.densify``; the dense full-range tensor
+        is ~180 MB per sample, so it is only ever built on the device), in channels-last layout
+        when ``channels_last``. A :class:`PointsBatch` (the data module's device path, when its
+        hook did not run: a bare loop over a loader) is voxelised first. A batch that already has
+        ``bev`` is returned as is. Raises ``ConfigError`` when the batch's grid has another
+        channel count than the network.
+        """
+        if isinstance(batch, PointsBatch):
+            batch = batch.voxelize()
+        if not isinstance(batch, SweepBatch):
+            raise TypeError(f"DetectorModule expects an oyster.data.batch.SweepBatch, got "
+                            f"{type(batch).__name__} (collate samples with "
+                            "oyster.data.batch.collate)")
+        if batch.bev is not None:
+            return batch
+        grid = batch.grid
+        if grid.channels != self.network.in_channels:
+            raise ConfigError(
+                f"the batch's voxel grid has {grid.channels} channels ({grid.num_sweeps} "
+                f"sweeps × {grid.height_bins} height bins) but the network expects "
+                f"{self.network.in_channels}; set model.init_args.grid to data.init_args.grid"
+            )
+        bev = densify(batch.voxels, batch.batch_size, grid, channels_last=self.channels_last)
+        return dataclasses.replace(batch, bev=bev)
 
     def output_grid(self, grid: VoxelGrid) -> OutputGrid:
         """The output pixel grid of ``grid`` (the network predicts at 4× down)."""
@@ -200,14 +217,14 @@ class DetectorModule(L.LightningModule):
 
     # -- losses --------------------------------------------------------------------------------
     def compute_losses(
-        self, cls: torch.Tensor, reg: torch.Tensor, batch: dict[str, Any]
+        self, cls: torch.Tensor, reg: torch.Tensor, batch: SweepBatch
     ) -> tuple[dict[str, torch.Tensor], Targets]:
         """Losses of a batch: ``{"loss", "focal_pos", "focal_neg", "rgiou", "num_pos"}``."""
-        out_grid = self.output_grid(batch["grid"])
+        out_grid = self.output_grid(batch.grid)
         if cls.shape[-2:] != (out_grid.rows, out_grid.cols):
             raise RuntimeError(f"output {tuple(cls.shape)} does not match the grid {out_grid}")
         targets = assign_targets(
-            batch["boxes"], batch.get("ignore"), out_grid, self.generator, self.pos_iou,
+            batch.boxes, batch.ignore, out_grid, self.generator, self.pos_iou,
             self.ignore_iou,
         )
         pos_loss, neg_loss = focal_loss(
@@ -242,11 +259,12 @@ class DetectorModule(L.LightningModule):
                 "SyncBatchNorm runs on GPUs only: pass --trainer.sync_batchnorm false for CPU "
                 "DDP (the GPU configs configs/pandaset.yaml and configs/av2.yaml set it true)")
 
-    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        cls, reg = self(batch["bev"])
+    def training_step(self, batch: SweepBatch | PointsBatch, batch_idx: int) -> torch.Tensor:
+        batch = self.prepare_batch(batch)
+        cls, reg = self(batch.bev)
         losses, _ = self.compute_losses(cls, reg, batch)
         if self._trainer is not None:  # also usable bare (benchmarks, tests)
-            bs = int(batch["batch_size"])
+            bs = batch.batch_size
             self.log("train/loss", losses["loss"], prog_bar=True, batch_size=bs)
             self.log_dict(
                 {f"train/{k}": v for k, v in losses.items() if k != "loss"}, batch_size=bs
@@ -271,18 +289,19 @@ class DetectorModule(L.LightningModule):
             self._metrics[stage] = DetectionMetrics(**kwargs).to(self.device)
         return self._metrics[stage]
 
-    def _eval_step(self, batch: dict[str, Any], stage: str) -> None:
-        cls, reg = self(batch["bev"])
-        bs = int(batch["batch_size"])
-        if any(len(b) for b in batch["boxes"]):
+    def _eval_step(self, batch: SweepBatch | PointsBatch, stage: str) -> None:
+        batch = self.prepare_batch(batch)
+        cls, reg = self(batch.bev)
+        bs = batch.batch_size
+        if any(len(b) for b in batch.boxes):
             losses, _ = self.compute_losses(cls, reg, batch)
             self.log_dict({f"{stage}/{k}": v for k, v in losses.items()}, batch_size=bs)
-        gt = batch.get("gt") or [None] * bs
+        gt = batch.gt or [None] * bs
         have = [i for i, g in enumerate(gt) if g is not None]
         if not have:
             return
-        dets = self.detect(cls, reg, batch["grid"])
-        metric = self._metric(stage, batch["grid"])
+        dets = self.detect(cls, reg, batch.grid)
+        metric = self._metric(stage, batch.grid)
         metric.update([dets[i] for i in have], [gt[i] for i in have])
 
     def _eval_epoch_end(self, stage: str) -> None:
@@ -294,25 +313,26 @@ class DetectorModule(L.LightningModule):
         self.log_dict(values, sync_dist=False)
         metric.reset()
 
-    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def validation_step(self, batch: SweepBatch | PointsBatch, batch_idx: int) -> None:
         self._eval_step(batch, "val")
 
     def on_validation_epoch_end(self) -> None:
         self._eval_epoch_end("val")
 
-    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+    def test_step(self, batch: SweepBatch | PointsBatch, batch_idx: int) -> None:
         self._eval_step(batch, "test")
 
     def on_test_epoch_end(self) -> None:
         self._eval_epoch_end("test")
 
     def predict_step(
-        self, batch: dict[str, Any], batch_idx: int, dataloader_idx: int = 0
+        self, batch: SweepBatch | PointsBatch, batch_idx: int, dataloader_idx: int = 0
     ) -> list[Boxes]:
         """One ``Boxes`` (``score`` column, at most ``post_max`` boxes) per frame of the batch, in
-        the order of ``batch["meta"]``."""
-        cls, reg = self(batch["bev"])
-        return self.detect(cls, reg, batch["grid"])
+        the order of ``batch.meta``."""
+        batch = self.prepare_batch(batch)
+        cls, reg = self(batch.bev)
+        return self.detect(cls, reg, batch.grid)
 
     # -- optimisation --------------------------------------------------------------------------
     def configure_optimizers(self) -> Any:
@@ -377,31 +397,60 @@ def check_architecture(module: DetectorModule, checkpoint: dict[str, Any], path:
     )
 
 
-def _build_network(network: Detector | dict[str, Any] | None, channels: int) -> Detector:
-    if isinstance(network, Detector):
-        if network.in_channels != channels:
+def _build_network(network: nn.Module | dict[str, Any] | None, channels: int) -> nn.Module:
+    """The network from the config: a module, or ``{class_path, init_args}`` / plain arguments.
+
+    ``class_path`` is a ``DETECTORS`` name (default ``"pixor"``, the paper's :class:`Detector`)
+    or the import path of an ``nn.Module`` class; it is built with ``in_channels`` from the grid
+    and the other arguments, checked against its constructor. Anything else is a ``ConfigError``
+    naming it (never silently the default network).
+    """
+    if isinstance(network, nn.Module):
+        given = getattr(network, "in_channels", channels)
+        if given != channels:
             raise ConfigError(
-                f"model.network has in_channels={network.in_channels} but the voxel grid has "
+                f"model.network has in_channels={given} but the voxel grid has "
                 f"{channels} channels; drop in_channels from the network config (it is taken "
                 "from the grid)"
             )
         return network
     kwargs = dict(network or {})
-    kwargs.pop("class_path", None)
+    name = kwargs.pop("class_path", None) or "pixor"
     if "init_args" in kwargs:
-        kwargs = dict(kwargs["init_args"])
+        kwargs = dict(kwargs.pop("init_args") or {})
     given = kwargs.pop("in_channels", None)
     if given is not None and int(given) != channels:
         raise ConfigError(
             f"model.network.in_channels={given} but the voxel grid has {channels} channels "
             "(num_sweeps × height bins); drop in_channels from the network config"
         )
+    factory = network_factory(str(name))
+    check_arguments(factory, {"in_channels": channels, **kwargs}, f"model.network {name!r}")
     try:
-        return Detector(in_channels=channels, **kwargs)
-    except TypeError as exc:
-        raise ConfigError(f"model.network: {exc}") from exc
+        return factory(in_channels=channels, **kwargs)
     except ValueError as exc:
-        raise ConfigError(f"model.network: {exc}") from exc
+        raise ConfigError(f"model.network {name!r}: {exc}") from exc
+
+
+def network_factory(name: str) -> Any:
+    """The network class for a config's ``class_path``: a ``DETECTORS`` name, or the import path
+    of an ``nn.Module`` subclass (``ConfigError`` otherwise)."""
+    import importlib
+
+    from oyster.registry import DETECTORS
+
+    if "." not in name or name in DETECTORS:
+        return DETECTORS.get(name)  # RegistryError names the registered networks
+    module, _, attr = name.rpartition(".")
+    try:
+        obj = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"model.network class_path {name!r}: cannot import it ({exc})"
+                          ) from exc
+    if not (isinstance(obj, type) and issubclass(obj, nn.Module)):
+        raise ConfigError(f"model.network class_path {name!r} is not a torch.nn.Module class; "
+                          f"registered networks: {DETECTORS.names()}")
+    return obj
 
 
 def _plain(value: Any) -> Any:
