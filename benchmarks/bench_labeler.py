@@ -49,7 +49,8 @@ from sklearn.metrics import adjusted_rand_score  # noqa: E402
 
 from oyster.data.sources import build_source  # noqa: E402
 from oyster.labelers.boxfit import fit_lshape  # noqa: E402
-from oyster.labelers.cluster import cluster_labels, dbscan, non_noise_mask  # noqa: E402
+from oyster.labelers.cluster import cluster_labels, dbscan  # noqa: E402
+from oyster.labelers.neighbourhood import non_noise_mask  # noqa: E402
 from oyster.registry import LABELERS  # noqa: E402
 from oyster.structures import FULL_RANGE  # noqa: E402
 

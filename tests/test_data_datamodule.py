@@ -9,14 +9,9 @@ import pytest
 import torch
 
 from oyster import Boxes, ConfigError, DataError, Frame
-from oyster.data.batch import Sample, SampleMeta, SweepBatch
-from oyster.data.datamodule import (
-    EpochSampler,
-    OysterDataModule,
-    SweepDataset,
-    collate,
-    sample_rng,
-)
+from oyster.data.batch import Sample, SampleMeta, SweepBatch, collate
+from oyster.data.datamodule import OysterDataModule
+from oyster.data.dataset import EpochSampler, SweepDataset, sample_rng
 from oyster.data.raydrop import RayDrop
 from oyster.data.sources import Source, SourceSpec
 from oyster.data.sweeps import stack_sweeps

@@ -18,7 +18,8 @@ from lightning.fabric.utilities.apply_func import move_data_to_device
 
 from oyster import Boxes, Frame
 from oyster.data.batch import PointsBatch, PointsSample, Sample, SampleMeta, SweepBatch, collate
-from oyster.data.datamodule import OysterDataModule, SweepDataset, sample_rng
+from oyster.data.datamodule import OysterDataModule
+from oyster.data.dataset import SweepDataset, sample_rng
 from oyster.data.device import _passes, voxelize_points_batch
 from oyster.data.raydrop import RayDrop, RayDropParams, keep_mask_torch
 from oyster.data.sources import Source

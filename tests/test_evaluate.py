@@ -210,7 +210,7 @@ def test_evaluate_names_a_timestamp_mismatch(synthetic, tmp_path, capsys):
 
 
 def test_datamodule_validation_targets_follow_the_rule():
-    from oyster.data.datamodule import SweepDataset
+    from oyster.data.dataset import SweepDataset
     from oyster.data.sources import build_source
     from oyster.data.voxelize import VoxelGrid
 

@@ -9,7 +9,8 @@ from sklearn.cluster import DBSCAN
 from sklearn.metrics import adjusted_rand_score
 
 from oyster.errors import DataError
-from oyster.labelers.cluster import core_and_non_noise, core_mask, dbscan, non_noise_mask
+from oyster.labelers.cluster import dbscan
+from oyster.labelers.neighbourhood import core_and_non_noise, core_mask, non_noise_mask
 
 
 def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
@@ -145,7 +146,8 @@ def test_huge_extent_is_a_clear_error():
 def test_subset_reuses_the_superset_search_exactly(seed):
     # The labeler's second pass: the neighbourhood of a subset derived from the first pass must
     # equal a fresh one (core flags) and give the same clusters.
-    from oyster.labelers.cluster import cluster_labels, neighbourhood
+    from oyster.labelers.cluster import cluster_labels
+    from oyster.labelers.neighbourhood import neighbourhood
 
     rng = np.random.default_rng(seed)
     ground = np.column_stack([rng.uniform(0, 20, (6000, 2)), rng.normal(0, 0.02, 6000)])

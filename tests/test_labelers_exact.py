@@ -11,11 +11,12 @@ from sklearn.cluster import DBSCAN
 from sklearn.metrics import adjusted_rand_score
 
 import oyster.labelers.boxfit as boxfit
-import oyster.labelers.cluster as cluster
+import oyster.labelers.grid as spatial_grid
 from oyster.data.sources import build_source
 from oyster.labelers.boxfit import fit_lshape_batch
-from oyster.labelers.cluster import cluster_labels, core_mask, dbscan, neighbourhood
+from oyster.labelers.cluster import cluster_labels, dbscan
 from oyster.labelers.ground import _candidates, fit_ground
+from oyster.labelers.neighbourhood import core_mask, neighbourhood
 from oyster.registry import LABELERS
 from oyster.structures import FULL_RANGE
 
@@ -63,7 +64,7 @@ def test_grid_bound_is_a_lower_bound_and_cover_is_exact(dim):
     rng = np.random.default_rng(dim)
     pts = _scene(rng, dim)
     eps = 0.4
-    grid = cluster._Grid(pts, eps)
+    grid = spatial_grid._Grid(pts, eps)
     bound = grid.lower_bound()
     count = cKDTree(pts).query_ball_point(pts, eps, return_length=True)
     assert np.all(bound <= count)
@@ -135,7 +136,7 @@ def test_lookup_table_and_binary_search_agree(monkeypatch):
     rng = np.random.default_rng(6)
     pts = _scene(rng, 3)
     with_table = dbscan(pts)
-    monkeypatch.setattr(cluster, "_LUT_MAX", 0)  # every lookup by binary search
+    monkeypatch.setattr(spatial_grid, "_LUT_MAX", 0)  # every lookup by binary search
     np.testing.assert_array_equal(dbscan(pts), with_table)
 
 

@@ -10,8 +10,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from oyster.data.batch import Sample, SampleMeta
-from oyster.data.datamodule import collate
+from oyster.data.batch import Sample, SampleMeta, collate
 from oyster.data.voxelize import VoxelGrid, voxelize
 from oyster.errors import ConfigError
 from oyster.geometry import bev_iou
@@ -285,7 +284,7 @@ def test_bf16_mixed_precision_fit_and_predict(tmp_path) -> None:
 
 def test_network_class_path_is_a_registered_name_or_a_module_class_never_silently_replaced():
     from oyster.errors import ConfigError
-    from oyster.models.detector import _build_network
+    from oyster.models.build import _build_network
     from oyster.models.network import Detector
 
     small = {"stem_channels": 8, "stem_layers": 1, "stage_blocks": [1, 1, 1],

@@ -22,7 +22,8 @@ from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from oyster.data.datamodule import OysterDataModule
 from oyster.errors import OysterError
-from oyster.models.detector import DetectorModule, coerce_grid
+from oyster.models.build import coerce_grid
+from oyster.models.detector import DetectorModule
 from oyster.models.prediction_writer import PredictionWriter
 from oyster.selftrain.settings import SelfTrainSettings
 

@@ -15,8 +15,8 @@ from oyster.data.voxelize import VoxelGrid, densify, voxelize
 
 _LAZY = {
     "OysterDataModule": "oyster.data.datamodule",
-    "SweepDataset": "oyster.data.datamodule",
-    "collate": "oyster.data.datamodule",
+    "SweepDataset": "oyster.data.dataset",
+    "collate": "oyster.data.batch",
 }
 
 __all__ = [

@@ -66,7 +66,7 @@ def _move(t: torch.Tensor, device: Device, non_blocking: bool) -> torch.Tensor:
 # -------------------------------------------------------------------------------- the CPU path
 @dataclass(frozen=True)
 class Sample:
-    """One voxelised sample (CPU path), as :class:`~oyster.data.datamodule.SweepDataset` gives it.
+    """One voxelised sample (CPU path), as :class:`~oyster.data.dataset.SweepDataset` gives it.
 
     Attributes:
         voxels: ``(K, 3) int64`` unique ``[channel, row, col]`` occupied voxels, sorted.
@@ -287,7 +287,7 @@ def _collate_points(samples: Sequence[PointsSample]) -> PointsBatch:
 
 
 def collate(samples: Sequence[Sample | PointsSample]) -> SweepBatch | PointsBatch:
-    """Batch samples of :class:`~oyster.data.datamodule.SweepDataset`.
+    """Batch samples of :class:`~oyster.data.dataset.SweepDataset`.
 
     :class:`Sample` s give a :class:`SweepBatch` (``voxels`` gains the sample index as its first
     column); :class:`PointsSample` s give a :class:`PointsBatch`. Every sample must have the same

@@ -12,7 +12,7 @@ Per batch, for all samples and sweeps at once (no loop over points):
 4. voxelisation: unique sorted ``[sample, channel, row, col]``
    (:func:`oyster.data.voxelize.voxels_from_linear_torch`).
 
-This is the CPU path's order (``SweepDataset`` in ``oyster.data.datamodule``) with the same
+This is the CPU path's order (``SweepDataset`` in ``oyster.data.dataset``) with the same
 float64 arithmetic, so both give the same voxels for the same seed (``tests/test_data_device.py``).
 
 On a CPU the batch goes through in passes of at most :data:`CPU_PASS_POINTS` points (whole sweeps

@@ -21,7 +21,7 @@ Choices where the paper is silent (also in ``docs/pipeline.md``):
 * One spherical ratio serves rows and columns ("the sampled spherical drop ratio"); the offsets are
   random, like the beam offset.
 * Angles are taken about the sensor: the ego origin lies on the ground, so ``sensor_height`` (or the
-  frame's ``meta["sensor_height"]``, see :mod:`oyster.data.datamodule`) is subtracted from z first.
+  frame's ``meta["sensor_height"]``, see :mod:`oyster.data.dataset`) is subtracted from z first.
 """
 
 from __future__ import annotations

@@ -2,7 +2,8 @@
 ``dbscan`` and ``pp_score`` labelers (``LABELERS.build(name, **params)``).
 
 Importing this package registers the labelers; the building blocks live in
-:mod:`oyster.labelers.cluster`, :mod:`oyster.labelers.ground`, :mod:`oyster.labelers.boxfit`.
+:mod:`oyster.labelers.cluster` (on :mod:`oyster.labelers.neighbourhood` and
+:mod:`oyster.labelers.grid`), :mod:`oyster.labelers.ground`, :mod:`oyster.labelers.boxfit`.
 """
 
 from oyster.labelers.dbscan import DBSCANLabeler

@@ -27,7 +27,7 @@ from oyster.errors import DataError
 
 # The plane maths lives in geometry; re-exported here, where the labeler recipe uses it.
 from oyster.geometry.plane import fit_plane_ransac, plane_height
-from oyster.labelers.cluster import Neighbourhood, neighbourhood
+from oyster.labelers.neighbourhood import Neighbourhood, neighbourhood
 
 
 @dataclass(frozen=True)
@@ -38,8 +38,8 @@ class GroundFit:
         non_ground: ``(N,) bool``, True for points kept (more than ``margin`` above the plane).
         plane: ``(3,) float64`` ``(a, b, c)`` of the final plane ``z = a x + b y + c`` (metres).
         non_noise: ``(N,) bool`` non-outlier points of the first pass.
-        first_pass: the first pass's :class:`oyster.labelers.cluster.Neighbourhood`, so that the
-            second DBSCAN can reuse it (``first_pass.subset(non_ground)``); None for no points.
+        first_pass: the first pass's :class:`oyster.labelers.neighbourhood.Neighbourhood`, so that
+            the second DBSCAN can reuse it (``first_pass.subset(non_ground)``); None for no points.
     """
 
     non_ground: np.ndarray

@@ -15,8 +15,12 @@ hook is overridden, and every step densifies it with :meth:`DetectorModule.prepa
   :class:`~oyster.models.prediction_writer.PredictionWriter` callback stores them.
 
 Hyper-parameters are saved as plain Python values (no pickled objects), so checkpoints load with
-``torch.load(weights_only=True)``, Lightning's default; a checkpoint of another architecture raises
-a :class:`~oyster.ConfigError` naming both architectures.
+``torch.load(weights_only=True)``, Lightning's default (:func:`load_detector`); a checkpoint of
+another architecture raises a :class:`~oyster.ConfigError` naming both architectures.
+
+The grid and network come from config values through :mod:`oyster.models.build`, the checkpoint
+check from :mod:`oyster.models.checkpoint`; ``coerce_grid`` and ``check_architecture`` are
+re-exported here.
 """
 
 from __future__ import annotations
@@ -27,42 +31,18 @@ from typing import Any
 
 import lightning as L
 import torch
-from torch import nn
 
 from oyster.data.batch import PointsBatch, SweepBatch
 from oyster.data.voxelize import VoxelGrid, densify
 from oyster.errors import ConfigError
+from oyster.models.build import _build_network, _plain, coerce_grid, grid_to_dict
+from oyster.models.checkpoint import _checkpoint_path, check_architecture
 from oyster.models.decode import decode_detections, regression_to_boxes
 from oyster.models.grid import OutputGrid
 from oyster.models.losses import focal_loss, rgiou_loss
 from oyster.models.network import Detector
 from oyster.models.targets import Targets, assign_targets
-from oyster.registry import check_arguments
-from oyster.structures import Boxes, Region
-
-
-def grid_to_dict(grid: VoxelGrid) -> dict[str, Any]:
-    """A :class:`VoxelGrid` as plain values (``region`` as ``[x_min, x_max, y_min, y_max]``)."""
-    out = dataclasses.asdict(grid)
-    out["region"] = list(grid.region.as_tuple())
-    return out
-
-
-def coerce_grid(grid: VoxelGrid | dict[str, Any] | None) -> VoxelGrid:
-    """A :class:`VoxelGrid` from a grid, a mapping of its fields, or None (the paper's grid)."""
-    if grid is None:
-        return VoxelGrid()
-    if isinstance(grid, VoxelGrid):
-        return grid
-    if isinstance(grid, dict):
-        fields = dict(grid)
-        if "region" in fields:
-            fields["region"] = Region.coerce(fields["region"])
-        try:
-            return VoxelGrid(**fields)
-        except TypeError as exc:
-            raise ConfigError(f"model.grid: {exc}") from exc
-    raise ConfigError(f"model.grid must be a VoxelGrid or a mapping, got {type(grid).__name__}")
+from oyster.structures import Boxes
 
 
 class DetectorModule(L.LightningModule):
@@ -357,111 +337,6 @@ class DetectorModule(L.LightningModule):
         state = checkpoint.get("oyster_target_generator")
         if isinstance(state, torch.Tensor):
             self.generator.set_state(state)
-
-
-def _checkpoint_path(module: L.LightningModule) -> str:
-    trainer = module._trainer
-    path = getattr(trainer, "ckpt_path", None) if trainer is not None else None
-    return str(path) if path else "<checkpoint>"
-
-
-def check_architecture(module: DetectorModule, checkpoint: dict[str, Any], path: str) -> None:
-    """Raise ``ConfigError`` if ``checkpoint``'s weights do not fit ``module``'s network."""
-    state = checkpoint.get("state_dict")
-    if not isinstance(state, dict):
-        raise ConfigError(f"{path}: not a Lightning checkpoint (no 'state_dict')")
-    own = module.state_dict()
-    missing = [k for k in own if k not in state]
-    unexpected = [k for k in state if k not in own]
-    mismatched = [
-        k for k in own
-        if k in state and isinstance(state[k], torch.Tensor) and state[k].shape != own[k].shape
-    ]
-    if not (missing or unexpected or mismatched):
-        return
-    saved = (checkpoint.get("hyper_parameters") or {}).get("network", "unknown")
-    details = []
-    if mismatched:
-        k = mismatched[0]
-        details.append(f"{len(mismatched)} weight(s) of another shape, e.g. {k}: checkpoint "
-                       f"{tuple(state[k].shape)} vs model {tuple(own[k].shape)}")
-    if missing:
-        details.append(f"{len(missing)} weight(s) missing, e.g. {missing[0]}")
-    if unexpected:
-        details.append(f"{len(unexpected)} unexpected weight(s), e.g. {unexpected[0]}")
-    raise ConfigError(
-        f"checkpoint {path} was trained with another detector architecture "
-        f"({'; '.join(details)}). Checkpoint network: {saved}; configured network: "
-        f"{_plain(module.network.config)}. Use the config the checkpoint was trained with "
-        f"(model.init_args.network and data.init_args.grid)."
-    )
-
-
-def _build_network(network: nn.Module | dict[str, Any] | None, channels: int) -> nn.Module:
-    """The network from the config: a module, or ``{class_path, init_args}`` / plain arguments.
-
-    ``class_path`` is a ``DETECTORS`` name (default ``"pixor"``, the paper's :class:`Detector`)
-    or the import path of an ``nn.Module`` class; it is built with ``in_channels`` from the grid
-    and the other arguments, checked against its constructor. Anything else is a ``ConfigError``
-    naming it (never silently the default network).
-    """
-    if isinstance(network, nn.Module):
-        given = getattr(network, "in_channels", channels)
-        if given != channels:
-            raise ConfigError(
-                f"model.network has in_channels={given} but the voxel grid has "
-                f"{channels} channels; drop in_channels from the network config (it is taken "
-                "from the grid)"
-            )
-        return network
-    kwargs = dict(network or {})
-    name = kwargs.pop("class_path", None) or "pixor"
-    if "init_args" in kwargs:
-        kwargs = dict(kwargs.pop("init_args") or {})
-    given = kwargs.pop("in_channels", None)
-    if given is not None and int(given) != channels:
-        raise ConfigError(
-            f"model.network.in_channels={given} but the voxel grid has {channels} channels "
-            "(num_sweeps × height bins); drop in_channels from the network config"
-        )
-    factory = network_factory(str(name))
-    check_arguments(factory, {"in_channels": channels, **kwargs}, f"model.network {name!r}")
-    try:
-        return factory(in_channels=channels, **kwargs)
-    except ValueError as exc:
-        raise ConfigError(f"model.network {name!r}: {exc}") from exc
-
-
-def network_factory(name: str) -> Any:
-    """The network class for a config's ``class_path``: a ``DETECTORS`` name, or the import path
-    of an ``nn.Module`` subclass (``ConfigError`` otherwise)."""
-    import importlib
-
-    from oyster.registry import DETECTORS
-
-    if "." not in name or name in DETECTORS:
-        return DETECTORS.get(name)  # RegistryError names the registered networks
-    module, _, attr = name.rpartition(".")
-    try:
-        obj = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError(f"model.network class_path {name!r}: cannot import it ({exc})"
-                          ) from exc
-    if not (isinstance(obj, type) and issubclass(obj, nn.Module)):
-        raise ConfigError(f"model.network class_path {name!r} is not a torch.nn.Module class; "
-                          f"registered networks: {DETECTORS.names()}")
-    return obj
-
-
-def _plain(value: Any) -> Any:
-    """Tuples → lists, recursively (plain YAML/JSON-friendly values)."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, Region):
-        return list(value.as_tuple())
-    return value
 
 
 def load_detector(path: str, map_location: Any = None) -> DetectorModule:
