@@ -330,3 +330,18 @@ def test_builtin_default_is_configs_synthetic_yaml():
     # One file: the package's synthetic.yaml, which configs/synthetic.yaml links to.
     shipped = load_config(Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml")
     assert builtin_default() == shipped
+
+
+def test_selftrain_print_config_shows_the_resolved_section_and_runs_nothing(tmp_path, capsys):
+    import yaml
+
+    from oyster.cli import main
+
+    smoke = str(Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml")
+    run = tmp_path / "run"
+    assert main(["selftrain", "--config", smoke, "--run_dir", str(run), "--rounds", "2",
+                 "--selftrain.q", "4", "--print_config"]) == 0
+    shown = yaml.safe_load(capsys.readouterr().out)
+    assert shown["selftrain"]["rounds"] == 2 and shown["selftrain"]["q"] == 4.0
+    assert shown["selftrain"]["tracker"] == "greedy"  # defaults filled in
+    assert not run.exists()

@@ -6,7 +6,7 @@ Public names: :class:`Boxes`, :class:`Frame`, :class:`Region`, the errors, and (
 that build them) :class:`LabelStore`. Registries live in :mod:`oyster.registry`.
 """
 
-from oyster.errors import ConfigError, DataError, OysterError, RegistryError
+from oyster.errors import ConfigError, DataError, OutputError, OysterError, RegistryError
 from oyster.structures import FULL_RANGE, NEAR_RANGE, Boxes, Frame, Region
 
 __version__ = "0.1.0"
@@ -32,5 +32,6 @@ __all__ = [
     "DataError",
     "ConfigError",
     "RegistryError",
+    "OutputError",
     "__version__",
 ]

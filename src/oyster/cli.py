@@ -84,13 +84,13 @@ def run_tool(name: str, argv: Sequence[str]) -> Any:
 
 
 def run_tool_function(func: Callable[..., Any], name: str, argv: Sequence[str],
-                      help_text: str = "") -> Any:
+                      help_text: str = "", given: dict[str, Any] | None = None) -> Any:
     """Parse ``argv`` against ``func``'s signature (jsonargparse) and call it.
 
     A function with an ``overrides`` parameter also takes config values spelt as ``oyster fit``
     spells them (``--selftrain.q 4``, ``--trainer.devices 2``): those tokens are split off
     (:func:`oyster.selftrain.config.split_overrides`) and passed as that list, for the one config
-    parser to check.
+    parser to check. ``given`` holds arguments the caller already took from ``argv``.
     """
     import inspect
 
@@ -107,13 +107,14 @@ def run_tool_function(func: Callable[..., Any], name: str, argv: Sequence[str],
         description=(func.__doc__ or help_text).strip(),
         exit_on_error=True,
     )
-    parser.add_function_arguments(func, as_group=False, skip={"overrides"})
+    given = dict(given or {})
+    parser.add_function_arguments(func, as_group=False, skip={"overrides", *given})
     cfg = parser.parse_args(_normalise_options(func, argv))
     kwargs = parser.instantiate(cfg).as_dict()
     kwargs.pop("__path__", None)
     if overrides is not None:
         kwargs["overrides"] = overrides
-    return func(**kwargs)
+    return func(**kwargs, **given)
 
 
 def _normalise_options(func: Callable[..., Any], argv: Sequence[str]) -> list[str]:
@@ -198,6 +199,13 @@ def main(args: Sequence[str] | None = None) -> int:
             return 0
     except OysterError as exc:
         print(f"oyster {name}: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        # The one place OS errors (no permission, disk full, a file where a folder is needed)
+        # become a one-line error naming the path and the reason, for every command.
+        from oyster.outputs import describe_os_error
+
+        print(f"oyster {name}: error: {describe_os_error(exc)}", file=sys.stderr)
         return 1
     import difflib
 

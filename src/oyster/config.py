@@ -44,11 +44,13 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
         where = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc)
         raise ConfigError(f"config file {str(path)!r}{where}: invalid YAML: {problem}") from exc
-    if cfg is None:
-        return {}
+    if cfg is None:  # an empty file (or only comments) is a mistake, not "no config"
+        raise ConfigError(f"config file {str(path)!r} is empty; expected a mapping of config keys "
+                          "(data:, model:, trainer:, ...; see configs/synthetic.yaml), or leave "
+                          "out --config for the built-in synthetic world")
     if not isinstance(cfg, dict):
-        raise ConfigError(f"config file {str(path)!r}: the top level must be a mapping, "
-                          f"got {type(cfg).__name__}")
+        raise ConfigError(f"config file {str(path)!r}: the top level must be a mapping of config "
+                          f"keys (data:, model:, ...), got {type(cfg).__name__}")
     imports = cfg.get("imports")
     if imports is not None:
         # Plug-in components register on import: every command reading this file sees them.
@@ -120,6 +122,10 @@ def splits(cfg: Mapping[str, Any] | str | os.PathLike,
                               f"ids, got {ids!r}")
         ids = [str(i) for i in ids]
         bad = [i for i in ids if i not in known_set]
+        for i in bad:
+            reason = source.missing_log_reason(i)  # e.g. the log folder lacks its poses.parquet
+            if reason is not None:
+                raise ConfigError(f"config key 'data.init_args.splits.{name}': {reason}")
         if bad:
             raise ConfigError(
                 f"config key 'data.init_args.splits.{name}': log id(s) {bad} are not in the "

@@ -29,3 +29,8 @@ class RegistryError(ConfigError, KeyError):
 
     def __str__(self) -> str:  # KeyError would wrap the message in quotes
         return str(self.args[0]) if self.args else ""
+
+
+class OutputError(OysterError):
+    """An output cannot be written where asked (not a folder, no permission, disk full, the
+    command's own input); names the option, the path and the reason."""

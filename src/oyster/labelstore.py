@@ -11,7 +11,8 @@ documented in ``docs/formats.md``)::
 ``?`` marks nullable columns: a ``Boxes`` column absent at write time is stored as nulls and is
 absent again when read back. Frames without boxes have no rows, so the file's key-value metadata
 (``oyster.labelstore``, a JSON object) records the schema version, the frame indices and timestamps
-of every frame and which optional ``Boxes`` columns were present. Any Parquet reader (pandas,
+of every frame, which optional ``Boxes`` columns were present and, optionally, the producer's
+``params``. Any Parquet reader (pandas,
 polars, pyarrow) reads the rows; :meth:`LabelStore.read` also restores the empty frames.
 
 Writes are atomic: the table goes to a temporary file in the same directory, then ``os.replace``
@@ -28,7 +29,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,9 @@ class LogInfo:
         columns: the optional ``Boxes`` columns present.
         round: the self-training round that produced the labels, or None.
         source: what produced them (``"dbscan"``, ``"detector"``, ``"dbscan+refine"``…), or None.
+        params: the producer's parameters as written (a JSON object, e.g. the labeler's
+            constructor arguments), or None where the writer gave none (and in files written
+            before the field existed).
     """
 
     log_id: str
@@ -96,6 +100,7 @@ class LogInfo:
     columns: tuple[str, ...]
     round: int | None
     source: str | None
+    params: dict[str, Any] | None = None
 
 
 class LabelStore:
@@ -143,6 +148,7 @@ class LabelStore:
         frame_indices: Sequence[int] | np.ndarray | None = None,
         round: int | None = None,
         source: str | None = None,
+        params: Mapping[str, Any] | None = None,
     ) -> Path:
         """Write the boxes of every frame of ``log_id`` (replacing any earlier file), atomically.
 
@@ -153,6 +159,9 @@ class LabelStore:
             frame_indices: ``(F,)`` distinct frame indices, or None for ``0 .. F-1``.
             round: the self-training round that produced the labels (0 = seed labels), or None.
             source: what produced them (``"dbscan"``, ``"detector"``…), or None.
+            params: the producer's parameters (JSON-serialisable: numbers, strings, lists,
+                mappings), recorded in the metadata so that a later run can tell whether the
+                labels were made the same way (:meth:`info`), or None.
 
         Returns:
             The path written.
@@ -170,6 +179,7 @@ class LabelStore:
         if len(np.unique(frames)) != n_frames:
             raise DataError(f"{where}: frame_indices must be distinct, got {frames.tolist()}")
         stamps = _int_array(timestamps_ns, n_frames, "timestamps_ns", where)
+        params_json = _json_params(params, where)
 
         present = [c for c in OPTIONAL_COLUMNS if any(c in b for b in frames_boxes)]
         counts = np.array([len(b) for b in frames_boxes], dtype=np.int64)
@@ -217,6 +227,8 @@ class LabelStore:
             "round": round,
             "source": source,
         }
+        if params_json is not None:
+            meta["params"] = params_json
         table = table.replace_schema_metadata({METADATA_KEY: json.dumps(meta).encode()})
         return atomic_write(path, lambda f: pq.write_table(table, f))
 
@@ -234,6 +246,7 @@ class LabelStore:
             columns=tuple(meta["columns"]),
             round=None if meta.get("round") is None else int(meta["round"]),
             source=meta.get("source"),
+            params=meta.get("params"),
         )
 
     def metadata(self, log_id: str) -> dict[str, Any]:
@@ -332,6 +345,27 @@ def _parse_metadata(schema: pa.Schema, path: Path) -> dict[str, Any]:
     if unknown or len(meta["frame_indices"]) != meta["num_frames"]:
         raise DataError(f"{str(path)!r}: inconsistent metadata {meta}")
     return meta
+
+
+def _json_params(params: Mapping[str, Any] | None, where: str) -> dict[str, Any] | None:
+    """``params`` as the plain JSON object stored (keys sorted; numpy scalars as numbers)."""
+    if params is None:
+        return None
+    if not isinstance(params, Mapping):
+        raise DataError(f"{where}: params must be a mapping, got {type(params).__name__}")
+
+    def plain(value: Any) -> Any:
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+        raise TypeError(type(value).__name__)
+
+    try:
+        return json.loads(json.dumps(dict(params), sort_keys=True, default=plain))
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{where}: params must be JSON-serialisable (numbers, strings, lists, "
+                        f"mappings): {exc}") from exc
 
 
 def _int_array(values: Any, n: int, name: str, where: str) -> np.ndarray | None:

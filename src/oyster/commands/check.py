@@ -163,7 +163,10 @@ def check(
     from oyster.atomic import atomic_write_text
     from oyster.config import load_config, source_spec
     from oyster.data.sources.base import SourceSpec, build_source
+    from oyster.outputs import check_output_file
 
+    if out is not None:
+        check_output_file(out, "--out", "oyster check")
     spec = source_spec(load_config(config)) if config else SourceSpec()
     source = build_source(spec)
     ids = list(log) if log else source.log_ids()

@@ -51,9 +51,13 @@ def evaluate(
     from oyster.config import evaluated_gt, load_config, source_spec, splits
     from oyster.data.sources.base import SourceSpec, build_source
     from oyster.labelstore import LabelStore
+    from oyster.outputs import check_not_input, check_output_file
 
     if not Path(labels).is_dir():
         raise ConfigError(f"oyster evaluate: --labels {labels!r} is not a folder (a label store)")
+    if out is not None:
+        check_not_input("oyster evaluate", {"--labels": labels}, {"--out": out})
+        check_output_file(out, "--out", "oyster evaluate")
     cfg = load_config(config) if config else {}
     spec = source_spec(cfg) if config else SourceSpec()
     source = build_source(spec)

@@ -36,9 +36,11 @@ def experiments(
         overrides: the --SECTION.KEY VALUE options (collected from the command line).
     """
     from oyster.lightning_cli import close_process_group
+    from oyster.outputs import check_output_dir
     from oyster.selftrain.cli import load_experiment_config, with_preset
     from oyster.selftrain.experiments import run_suite
 
+    check_output_dir(out, "--out", "oyster experiments")
     cfg = with_preset(load_experiment_config(config), preset)
     try:
         rows = run_suite(suite, cfg, out, only=only, overrides=list(overrides or []),

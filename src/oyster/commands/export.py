@@ -15,7 +15,7 @@ def export(
     default_height: float = 1.6,
     min_score: float = 0.0,
     ignored: Literal["drop", "keep"] = "drop",
-    count_points: bool = True,
+    count_points: bool | None = None,
 ) -> dict[str, int]:
     """Export a label store for other detectors (OpenPCDet, mmdetection3d, the AV2 devkit).
 
@@ -23,7 +23,8 @@ def export(
     egovehicle frame (for the av2 source: the exact inverse of its origin shift, so the av2 source
     reads the boxes back unchanged). ``--format kitti`` writes ``out/<log>/label_2/<frame>.txt``
     (KITTI's 16 fields, camera convention) and ``calib/<frame>.txt`` per frame. Conventions:
-    docs/byod.md.
+    docs/byod.md. ``out`` is replaced whole (no file of an earlier export survives); it must be
+    new, empty or an earlier export's folder, and not the label store itself.
 
     Args:
         labels: label store folder (e.g. runs/NAME/round_2/labels).
@@ -35,12 +36,17 @@ def export(
         default_category: class of boxes without a label (REGULAR_VEHICLE for av2, Car for kitti).
         default_height: height (m) of boxes without one; their centre is put at h/2 (on the
             ground).
-        min_score: leave out boxes scoring lower.
+        min_score: leave out boxes scoring lower, in [0, 1].
         ignored: drop or keep the boxes flagged ignore (short tracklets).
-        count_points: count each box's interior points for AV2 (needs --config).
+        count_points: count each box's interior points for AV2 (needs --config); default: when
+            --config is given.
     """
-    from oyster.export import export_store
+    from oyster.export import check_export_target, export_store
+    from oyster.outputs import check_not_input, check_output_dir
 
+    check_not_input("oyster export", {"--labels": labels}, {"--out": out})
+    check_output_dir(out, "--out", "oyster export")
+    check_export_target(out)
     source = None
     if config is not None:
         from oyster.config import source_spec

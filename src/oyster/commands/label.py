@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import re
+from collections.abc import Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
+
+import numpy as np
 
 from oyster.errors import ConfigError
 
@@ -23,12 +27,13 @@ def parse_shard(shard: str | None) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def _init_worker(spec: Any, name: str, params: dict[str, Any], out: str, round_: int) -> None:
+def _init_worker(spec: Any, name: str, params: dict[str, Any], out: str, round_: int,
+                 recorded: dict[str, Any]) -> None:
     from oyster.data.sources.base import build_source
     from oyster.registry import LABELERS
 
     _WORKER.update(source=build_source(spec), labeler=LABELERS.build(name, **params),
-                   out=out, name=name, round=round_)
+                   out=out, name=name, round=round_, recorded=recorded)
 
 
 def _work(log_id: str) -> tuple[str, int]:
@@ -36,19 +41,67 @@ def _work(log_id: str) -> tuple[str, int]:
 
     w = _WORKER
     return log_id, seed_labels(w["labeler"], w["source"], [log_id], w["out"], w["name"],
-                               w["round"], progress=False)
+                               w["round"], progress=False, params=w["recorded"])
 
 
-def _done(store: Any, log_id: str, n_frames: int) -> bool:
-    """True if ``log_id`` already has a readable label file covering all its frames."""
+def _plain(value: Any) -> Any:
+    """A constructor default as JSON: a Region as its 4 bounds, a dataclass as a mapping."""
+    import dataclasses
+
+    if hasattr(value, "as_tuple"):
+        return list(value.as_tuple())
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, np.generic):
+        return value.item()
+    return repr(value)
+
+
+def recorded_params(labeler: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """The labeler's full constructor arguments, as recorded in the store: its signature's
+    defaults overridden by ``params``, as a JSON object (so that ``--params '{"eps": 0.4}'``, the
+    default, and no ``--params`` compare equal)."""
+    import inspect
+    import json
+
+    from oyster.registry import LABELERS
+
+    factory = LABELERS.get(labeler)
+    out: dict[str, Any] = {}
+    try:
+        for p in inspect.signature(factory).parameters.values():
+            if p.default is not p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY):
+                out[p.name] = p.default
+    except (TypeError, ValueError):  # no signature to read: the given parameters only
+        pass
+    out.update(params)
+    return json.loads(json.dumps(out, sort_keys=True, default=_plain))
+
+
+def _state(store: Any, log_id: str, n_frames: int, labeler: str,
+           params: dict[str, Any]) -> str:
+    """What ``out`` holds for ``log_id``: ``"missing"`` (no readable file covering all its
+    frames: label it; a corrupt or partial file is replaced atomically), ``"done"`` (labelled by
+    this labeler with these parameters: skip), or a description of the other labeler /
+    parameters that made it."""
     from oyster.errors import DataError
 
     if not store.has(log_id):
-        return False
+        return "missing"
     try:
-        return store.info(log_id).num_frames == n_frames
+        info = store.info(log_id)
     except DataError:
-        return False  # corrupt or foreign file: label again (the write replaces it atomically)
+        return "missing"  # corrupt or foreign file: label again (the write replaces it atomically)
+    if info.num_frames != n_frames:
+        return "missing"
+    if info.source != labeler:
+        return f"labeler {info.source!r}"
+    # Files written before the store recorded params cannot tell: trust the labeler's name.
+    if info.params is not None and info.params != params:
+        diff = sorted(k for k in {*info.params, *params} if info.params.get(k) != params.get(k))
+        shown = ", ".join(f"{k}={info.params.get(k)!r} (now {params.get(k)!r})" for k in diff[:4])
+        return f"{labeler!r} with other parameters: {shown}{' …' if len(diff) > 4 else ''}"
+    return "done"
 
 
 def label(
@@ -66,9 +119,11 @@ def label(
 
     Labels each log of the experiment ``config``'s split with a registered labeler (``dbscan``:
     ground removal + DBSCAN + L-shape boxes; ``pp_score``: the MODEST persistence baseline) and
-    writes ``out/{log_id}.parquet`` atomically. Logs already written (readable, with every frame)
-    are skipped, so an interrupted run resumes where it stopped; ``--overwrite true`` relabels
-    them. Frames without clusters get empty label sets.
+    writes ``out/{log_id}.parquet`` atomically. Logs already written (readable, with every frame,
+    by the same labeler with the same parameters: the store records both) are skipped, so an
+    interrupted run resumes where it stopped; a store made with another labeler or parameters is
+    refused (naming both), and ``--overwrite true`` relabels. Frames without clusters get empty
+    label sets.
 
     Args:
         config: experiment config (YAML) whose data source and splits are used.
@@ -96,6 +151,7 @@ def label(
     from oyster.config import source_spec, splits
     from oyster.data.sources.base import build_source
     from oyster.labelstore import LabelStore
+    from oyster.outputs import check_output_dir
     from oyster.registry import LABELERS
     from oyster.selftrain.settings import labeler_params_for
     from oyster.selftrain.steps import seed_labels
@@ -103,6 +159,7 @@ def label(
     k, n_shards = parse_shard(shard)
     if workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {workers}")
+    check_output_dir(out, "--out", "oyster label")  # before any log is clustered
     spec = source_spec(config)
     # The source's preset, then the config's selftrain.labeler_params, then --params: the same
     # rule as `oyster selftrain`, so both label a config's data alike.
@@ -119,28 +176,39 @@ def label(
                               f"{sorted(available)}")
         log_ids = list(available[split])
     labeler_obj = LABELERS.build(labeler, **params)  # fail early on a bad name or parameter
+    recorded = recorded_params(labeler, params)
     mine = [log for i, log in enumerate(log_ids) if i % n_shards == k]
     store = LabelStore(out)
-    todo = [log for log in mine if overwrite or not _done(store, log, source.num_frames(log))]
+    states = {log: _state(store, log, source.num_frames(log), labeler, recorded) for log in mine}
+    other = {log: s for log, s in states.items() if s not in ("missing", "done")}
+    if other and not overwrite:
+        log, what = next(iter(other.items()))
+        raise ConfigError(
+            f"oyster label --out {out!r}: {len(other)} log(s) already labelled by {what}, e.g. "
+            f"{str(store.path(log))!r}; this run labels with {labeler!r} "
+            f"{json.dumps(params, sort_keys=True, default=str)}: pass --overwrite true to "
+            "relabel them, or give another --out")
+    todo = [log for log in mine if overwrite or states[log] != "done"]
     summary = {"logs": len(mine), "labelled": 0, "skipped": len(mine) - len(todo), "boxes": 0}
-    bar = tqdm(total=len(todo), desc=f"label ({labeler})", unit="log")
-    if workers == 1 or len(todo) <= 1:
-        for log_id in todo:
-            summary["boxes"] += seed_labels(labeler_obj, source, [log_id], out, labeler, round,
-                                            progress=True)
-            summary["labelled"] += 1
-            bar.update()
-    else:
-        ctx = multiprocessing.get_context("spawn")  # safe with torch/BLAS threads in the parent
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx,
-                                 initializer=_init_worker,
-                                 initargs=(spec, labeler, params, out, round)) as pool:
-            for fut in as_completed([pool.submit(_work, log_id) for log_id in todo]):
-                _, n_boxes = fut.result()
-                summary["boxes"] += n_boxes
+    # closed on an error too, so that the error message starts on a line of its own
+    with tqdm(total=len(todo), desc=f"label ({labeler})", unit="log") as bar:
+        if workers == 1 or len(todo) <= 1:
+            for log_id in todo:
+                summary["boxes"] += seed_labels(labeler_obj, source, [log_id], out, labeler, round,
+                                                progress=True, params=recorded)
                 summary["labelled"] += 1
                 bar.update()
-    bar.close()
+        else:
+            ctx = multiprocessing.get_context("spawn")  # safe with torch/BLAS threads in the parent
+            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx,
+                                     initializer=_init_worker,
+                                     initargs=(spec, labeler, params, out, round,
+                                               recorded)) as pool:
+                for fut in as_completed([pool.submit(_work, log_id) for log_id in todo]):
+                    _, n_boxes = fut.result()
+                    summary["boxes"] += n_boxes
+                    summary["labelled"] += 1
+                    bar.update()
     print(f"oyster label: {summary['labelled']} log(s) labelled, {summary['skipped']} skipped "
           f"(already in {out}), {summary['boxes']} boxes")
     return summary

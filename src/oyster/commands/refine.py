@@ -60,10 +60,16 @@ def refine(
     from oyster.config import source_spec
     from oyster.data.sources.base import build_source
     from oyster.labelstore import LabelStore
+    from oyster.outputs import check_not_input, check_output_dir, check_output_file
     from oyster.selftrain.steps import RefineOptions, refine_labels
 
     if out is None and picture is None:
         raise ConfigError("oyster refine: give --out (refined labels) and/or --picture (a PNG)")
+    check_not_input("oyster refine", {"--labels": labels}, {"--out": out, "--picture": picture})
+    if out is not None:
+        check_output_dir(out, "--out", "oyster refine")
+    if picture is not None:
+        check_output_file(picture, "--picture", "oyster refine")
     if config is None:
         raise ConfigError(
             "oyster refine: --config is required: tracking runs in world coordinates and the "

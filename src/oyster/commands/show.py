@@ -118,8 +118,10 @@ def show(
     Returns:
         the PNG path.
     """
+    from oyster.outputs import check_output_file
     from oyster.viz import save_figure
 
+    check_output_file(out, "--out", "oyster show")
     path = save_figure(show_figure(config, log, frame, region, gt, labels), out)
     print(f"wrote {path}")
     return path

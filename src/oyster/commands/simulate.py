@@ -20,7 +20,9 @@ def simulate(
 
     Writes ``OUT/<log_id>/{poses.parquet, gt.parquet, points/NNNNNN.npz}`` for logs ``synth-000``
     … (see docs/data.md). Read it back with the ``folder`` source (``root: OUT``); the frames are
-    identical to the ``synthetic`` source's with the same settings.
+    identical to the ``synthetic`` source's with the same settings. Each log is replaced whole or
+    not at all: it is written into a hidden sibling folder and swapped in when complete, so a
+    killed run leaves every log either old or new (run it again to finish).
 
     Args:
         out: output folder.
@@ -37,7 +39,9 @@ def simulate(
 
     from oyster.data.sources.folder import write_log
     from oyster.data.sources.synthetic import SyntheticSource
+    from oyster.outputs import check_output_dir
 
+    check_output_dir(out, "--out", "oyster simulate")
     opts = dict(options or {})
     clash = sorted({"num_logs", "frames_per_log", "seed"} & set(opts))
     if clash:

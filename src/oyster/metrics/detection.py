@@ -30,7 +30,15 @@ from torchmetrics.utilities.data import dim_zero_cat
 
 from oyster.errors import ConfigError, DataError
 from oyster.metrics import functional as F
-from oyster.metrics.matching import IGNORED, TP, Buckets, match_frames
+from oyster.metrics.matching import (
+    IGNORED,
+    MAX_BUCKETS,
+    TP,
+    Buckets,
+    bucket_dtype,
+    in_bucket,
+    match_frames,
+)
 from oyster.structures import FULL_RANGE, Boxes, Region
 
 DEFAULT_IOU_THRESHOLDS: tuple[float, ...] = (0.3, 0.5, 0.7)
@@ -64,7 +72,9 @@ class MatchedDetectionMetric(Metric):
             boxes behind the ego or farther out, detections and ground truth alike, are dropped
             (detections *before* the budget). ``None`` crops nothing (360° data, nuScenes).
         buckets: range buckets ``((lo, hi), ...)`` on the longitudinal x of the box centre (metres),
-            reported separately, or None. Bucket ``[lo, hi)``, the last one closed.
+            reported separately, or None. Bucket ``[lo, hi)`` (the one(s) reaching the farthest
+            edge closed); buckets may overlap or nest (``(0, 30), (0, 80)``): each is evaluated
+            on its own.
         interpolation: ``"all"`` (every recall point) or ``"101"`` (COCO) for AP.
         kwargs: torchmetrics ``Metric`` options (``dist_sync_on_step``, ``sync_on_compute``, ...).
     """
@@ -124,6 +134,16 @@ class MatchedDetectionMetric(Metric):
                 ``"ignore": (M,) bool``, or :class:`oyster.Boxes` (its ``ignore`` column is used
                 when present).
         """
+        for what, value in (("preds", preds), ("target", target)):
+            if isinstance(value, (Mapping, Boxes)) or not isinstance(value, Sequence):
+                got = _describe(value)
+                if isinstance(value, (Mapping, Boxes)):
+                    got = f"a single frame ({got})"
+                raise DataError(
+                    f"{type(self).__name__}.update: {what} must be a list with one entry per "
+                    f"frame, got {got}; for one frame pass a list of one: "
+                    "update([pred], [target])"
+                )
         if len(preds) != len(target):
             raise DataError(
                 f"{type(self).__name__}.update: preds has {len(preds)} frames, target has "
@@ -151,17 +171,36 @@ class MatchedDetectionMetric(Metric):
         """The pooled state of one criterion (``"iou"`` or ``"dtc"``).
 
         Returns:
-            ``(scores (R,) float32, outcome (R, T) int8, bucket (R, T) int8 or None)`` over the
+            ``(scores (R,) float32, outcome (R, T) int8, bucket (R, T) or None)`` over the
             ``R`` detections kept so far; outcome codes are :data:`~oyster.metrics.matching.TP`,
-            ``FP``, ``IGNORED``.
+            ``FP``, ``IGNORED``; ``bucket`` holds bit masks of the range buckets of each record
+            (bit ``b`` for ``buckets[b]``; decode with :meth:`in_bucket` or
+            :func:`oyster.metrics.matching.in_bucket`).
         """
         size = len(self.thresholds[criterion])
         scores = _cat(self.scores, (0,), torch.float32, self.device)
         outcome = _cat(getattr(self, f"{criterion}_outcome"), (0, size), torch.int8, self.device)
         bucket = None
         if self.buckets:
-            bucket = _cat(getattr(self, f"{criterion}_bucket"), (0, size), torch.int8, self.device)
+            dtype = torch.from_numpy(np.zeros(0, bucket_dtype(len(self.buckets)))).dtype
+            bucket = _cat(getattr(self, f"{criterion}_bucket"), (0, size), dtype, self.device)
         return scores, outcome, bucket
+
+    def in_bucket(self, criterion: str, bucket: int | Sequence[float]) -> Tensor:
+        """``(R, T) bool``: which records of ``criterion`` belong to a range bucket (its index in
+        ``buckets``, or its ``(lo, hi)``), per threshold. Buckets may overlap."""
+        if isinstance(bucket, (int, np.integer)):
+            b = int(bucket)
+        else:
+            edges = tuple(float(v) for v in bucket)
+            if edges not in self.buckets:
+                raise DataError(f"{type(self).__name__}: bucket {edges} is not one of "
+                                f"{self.buckets}")
+            b = self.buckets.index(edges)
+        if not 0 <= b < len(self.buckets):
+            raise DataError(f"{type(self).__name__}: bucket index {b} out of range; the metric "
+                            f"has {len(self.buckets)} buckets")
+        return in_bucket(self.records(criterion)[2], b)
 
     def plot(self, bucket: tuple[float, float] | None = None, title: str | None = None) -> Any:
         """Precision/recall curves of every criterion and threshold, as a matplotlib ``Figure``
@@ -192,7 +231,8 @@ class MatchedDetectionMetric(Metric):
                 ]
                 if bucket is not None:
                     for b, edges in enumerate(self.buckets):
-                        groups.append((edges, counted & (bucket[:, i] == b), num_gt[1 + b]))
+                        groups.append((edges, counted & in_bucket(bucket[:, i], b),
+                                       num_gt[1 + b]))
                 for edges, sel, n in groups:
                     if "ap" in values:
                         ap = F.average_precision(scores[sel], tp[sel], n, self.interpolation)
@@ -355,8 +395,9 @@ def _check_buckets(buckets: Sequence[Sequence[float]] | None) -> Buckets:
         if not lo < hi:
             raise ConfigError(f"a bucket needs lo < hi, got {b!r}")
         out.append((lo, hi))
-    if len(out) > 127:
-        raise ConfigError(f"at most 127 buckets (int8 state), got {len(out)}")
+    if len(out) > MAX_BUCKETS:
+        raise ConfigError(f"at most {MAX_BUCKETS} buckets (one bit each in the state), got "
+                          f"{len(out)}")
     return tuple(out)
 
 

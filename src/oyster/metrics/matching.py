@@ -19,7 +19,7 @@ Definitions (``docs/metrics.md``):
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -34,6 +34,8 @@ IGNORED: int = -1  # matched a ground-truth box flagged ``ignore``: neither TP n
 CHUNK_FRAMES = 32
 
 Buckets = tuple[tuple[float, float], ...]
+#: Range buckets a metric may have: one bit each in the per-record bit mask (int64).
+MAX_BUCKETS = 63
 FrameInput = tuple[np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]
 
 
@@ -74,19 +76,53 @@ def select_detections(
     return order, np.take_along_axis(ok, order, axis=1)
 
 
-def assign_buckets(x: np.ndarray, buckets: Buckets) -> np.ndarray:
-    """``int8``, ``x``'s shape: the range bucket of each longitudinal ``x`` (m), -1 if none.
+def bucket_membership(x: np.ndarray, buckets: Buckets) -> np.ndarray:
+    """``x.shape + (B,) bool``: which range buckets each longitudinal ``x`` (m) lies in.
 
-    Bucket ``i`` is ``[lo, hi)``, except the last, which is closed ``[lo, hi]`` so that the far edge
-    of the region (x = 80 m by default) belongs to it. With overlapping buckets the first one wins.
+    Every bucket is tested on its own, so overlapping or nested buckets (``(0, 30), (0, 80)``)
+    each hold every box in their range. Bucket ``(lo, hi)`` is ``[lo, hi)``, except that a
+    bucket reaching the farthest edge of all (``hi`` the largest upper bound) is closed
+    ``[lo, hi]``, so that the far edge of the region (x = 80 m by default) belongs to it.
     """
-    out = np.full(np.shape(x), -1, dtype=np.int8)
-    last = len(buckets) - 1
-    # Fill in reverse so that, where buckets overlap, the first listed one is written last and wins.
-    for i in range(last, -1, -1):
-        lo, hi = buckets[i]
-        out[(x >= lo) & ((x <= hi) if i == last else (x < hi))] = i
-    return out
+    x = np.asarray(x, dtype=np.float64)[..., None]
+    if not buckets:
+        return np.zeros(x.shape[:-1] + (0,), dtype=bool)
+    lo, hi = np.asarray(buckets, dtype=np.float64).T  # (B,) each
+    far = hi == hi.max()
+    return (x >= lo) & ((x < hi) | (far & (x == hi)))
+
+
+def bucket_dtype(n_buckets: int) -> np.dtype:
+    """The smallest signed integer type holding a bit mask of ``n_buckets`` (at most 63) buckets:
+    int8 for up to 7 (the state stays one byte per record for the usual 2 buckets), then int32,
+    int64 (types every ``torch.distributed`` backend gathers; gloo has no int16)."""
+    for dtype in (np.int8, np.int32, np.int64):
+        if n_buckets < 8 * np.dtype(dtype).itemsize:
+            return np.dtype(dtype)
+    raise ValueError(f"at most {MAX_BUCKETS} buckets, got {n_buckets}")
+
+
+def bucket_mask(member: np.ndarray) -> np.ndarray:
+    """``member.shape[:-1]`` bit masks of a ``(..., B) bool`` membership: bit ``b`` set when in
+    bucket ``b`` (dtype :func:`bucket_dtype` ``(B)``)."""
+    n = member.shape[-1]
+    weights = np.left_shift(1, np.arange(n, dtype=np.int64))
+    return (member.astype(np.int64) @ weights).astype(bucket_dtype(n))
+
+
+def in_bucket(mask: Any, b: int) -> Any:
+    """Bool array/tensor of ``mask``'s shape: bit ``b`` of the bucket bit masks (numpy or torch)."""
+    return ((mask >> b) & 1) == 1
+
+
+def assign_buckets(x: np.ndarray, buckets: Buckets) -> np.ndarray:
+    """``int8``, ``x``'s shape: the first range bucket holding each longitudinal ``x`` (m), -1 if
+    none (bounds as :func:`bucket_membership`). For overlapping buckets use the membership:
+    the metrics evaluate every bucket on its own."""
+    member = bucket_membership(x, buckets)
+    if not buckets:
+        return np.full(member.shape[:-1], -1, dtype=np.int8)
+    return np.where(member.any(axis=-1), member.argmax(axis=-1), -1).astype(np.int8)
 
 
 def iou_eligible(iou: np.ndarray, thresholds: Sequence[float]) -> np.ndarray:
@@ -182,8 +218,10 @@ class FrameRecords(NamedTuple):
         scores: ``(R,) float32``: frame by frame, each in descending order.
         outcome: criterion name (``"iou"``/``"dtc"``) -> ``(R, T) int8`` of :data:`TP`, :data:`FP`,
             :data:`IGNORED`, one column per threshold.
-        bucket: criterion name -> ``(R, T) int8`` range bucket (-1: none): the matched
-            ground-truth box's bucket for a match, the detection's own bucket otherwise.
+        bucket: criterion name -> ``(R, T)`` bit masks (:func:`bucket_dtype`) of the range
+            buckets the record belongs to (bit ``b``: bucket ``b``; :func:`in_bucket`): the
+            matched ground-truth box's buckets for a match, the detection's own otherwise.
+            Buckets may overlap: a record counts in every bucket holding it.
         num_gt: ``(1 + B,) int64``: non-ignored ground truth in the region, then per bucket.
     """
 
@@ -251,11 +289,10 @@ def match_frames(
     ]
     if parts:
         return FrameRecords.concatenate(parts)
-    empty = {k: np.zeros((0, len(ts)), np.int8) for k, ts in thresholds.items()}
     return FrameRecords(
         np.zeros(0, np.float32),
-        empty,
-        {k: v.copy() for k, v in empty.items()},
+        {k: np.zeros((0, len(ts)), np.int8) for k, ts in thresholds.items()},
+        {k: np.zeros((0, len(ts)), bucket_dtype(len(buckets))) for k, ts in thresholds.items()},
         np.zeros(1 + len(buckets), np.int64),
     )
 
@@ -282,11 +319,11 @@ def _match_chunk(
     gt_in = gt_valid & in_region(region, gt[..., :2].reshape(n_frames, n_gt, 2))
     counted = gt_in & ~ignore
 
-    gt_bucket = assign_buckets(gt[..., 0], buckets)
+    gt_member = bucket_membership(gt[..., 0], buckets)  # (F, M, B): each bucket on its own
+    gt_bucket = bucket_mask(gt_member)  # (F, M) bit masks
     num_gt = np.zeros(1 + len(buckets), dtype=np.int64)
     num_gt[0] = counted.sum()
-    if buckets:
-        num_gt[1:] = np.bincount(gt_bucket[counted & (gt_bucket >= 0)], minlength=len(buckets))
+    num_gt[1:] = (counted[..., None] & gt_member).sum(axis=(0, 1))
 
     # Geometry: exact IoU only for pairs whose bounding circles meet, in one call for the chunk.
     pairs = candidate_pairs(det, gt) & kept[:, :, None] & gt_in[:, None, :]
@@ -307,7 +344,7 @@ def _match_chunk(
     preferred = counted if (ignore & gt_in).any() else None
     match = greedy_match(iou, eligible, preferred)
 
-    det_bucket = assign_buckets(det[..., 0], buckets)  # (F, D)
+    det_bucket = bucket_mask(bucket_membership(det[..., 0], buckets))  # (F, D) bit masks
     outcome, bucket = {}, {}
     start = 0
     for name, ts in thresholds.items():
@@ -321,8 +358,8 @@ def _match_chunk(
             gt_b = np.take_along_axis(gt_bucket, j, axis=1).reshape(m.shape)
         else:
             tp = ign = np.zeros(m.shape, bool)
-            gt_b = np.zeros(m.shape, np.int8)
+            gt_b = np.zeros(m.shape, gt_bucket.dtype)
         out = np.where(tp, np.int8(TP), np.where(ign, np.int8(IGNORED), np.int8(FP)))
         outcome[name] = out[kept]  # (R, T), frame by frame
-        bucket[name] = np.where(hit, gt_b, det_bucket[:, :, None]).astype(np.int8)[kept]
+        bucket[name] = np.where(hit, gt_b, det_bucket[:, :, None]).astype(gt_bucket.dtype)[kept]
     return FrameRecords(scores[kept].astype(np.float32), outcome, bucket, num_gt)

@@ -24,7 +24,7 @@ from oyster.metrics.detection import (
     bucket_name,
     result_key,
 )
-from oyster.metrics.matching import IGNORED, TP
+from oyster.metrics.matching import IGNORED, TP, in_bucket
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -126,7 +126,7 @@ def pr_curves(
         for i, t in enumerate(ts):
             sel = outcome[:, i] != IGNORED
             if bucket is not None and buckets is not None:
-                sel &= buckets[:, i] == col - 1
+                sel &= in_bucket(buckets[:, i], col - 1)  # buckets may overlap
             p, r, s = F.precision_recall_curve(scores[sel], outcome[sel, i] == TP, num_gt)
             key = f"{crit}{t:g}" + ("" if bucket is None else f"/{bucket_name(bucket)}")
             curves[key] = PRCurve(p.cpu().numpy(), r.cpu().numpy(), s.cpu().numpy())

@@ -72,6 +72,7 @@ def selftrain(
     preset: str | None = None,
     rounds: int | None = None,
     force_new_round: bool = False,
+    print_config: bool = False,
     overrides: list[str] | None = None,
 ) -> Path:
     """Self-train the detector from seed labels, round by round (resumable: run the same command
@@ -93,18 +94,27 @@ def selftrain(
             --selftrain.rounds.
         force_new_round: accept a changed config on resume (applies from the first incomplete
             step).
+        print_config: print the resolved config (every default filled in, the selftrain
+            section included) and exit without running.
         overrides: the --SECTION.KEY VALUE options (collected from the command line).
 
     Returns:
         the run directory.
     """
     from oyster.lightning_cli import close_process_group
+    from oyster.outputs import check_output_dir
     from oyster.selftrain.loop import SelfTrainingLoop
 
+    check_output_dir(run_dir, "--run_dir", "oyster selftrain")
     cfg = with_preset(load_experiment_config(config), preset)
     tokens = (["--selftrain.rounds", str(rounds)] if rounds is not None else []) + list(
         overrides or [])
     loop = SelfTrainingLoop(cfg, run_dir, overrides=tokens, force_new_round=force_new_round)
+    if print_config:
+        import yaml
+
+        print(yaml.safe_dump(loop.config, sort_keys=False), end="")
+        return Path(run_dir)
     try:
         loop.run()
     finally:
@@ -118,7 +128,11 @@ def run(argv: Sequence[str]) -> int:
     """``oyster selftrain [options]``; returns 0."""
     from oyster.cli import run_tool_function
 
-    run_tool_function(selftrain, "selftrain", argv)
+    argv = list(argv)
+    # --print_config as oyster fit spells it (jsonargparse reserves that name for itself).
+    show = "--print_config" in argv
+    argv = [a for a in argv if a != "--print_config"]
+    run_tool_function(selftrain, "selftrain", argv, given={"print_config": show})
     return 0
 
 

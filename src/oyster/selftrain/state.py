@@ -25,12 +25,11 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from oyster.atomic import atomic_write_text
+from oyster.atomic import atomic_write_text, make_temp_dir
 from oyster.errors import ConfigError, DataError
 
 STATE_VERSION = 1
@@ -232,7 +231,7 @@ class RunDir:
         """
         tmp_root = self.tmp_root(k)
         tmp_root.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{final.name}.", dir=tmp_root))
+        tmp = make_temp_dir(tmp_root, prefix=f"{final.name}.")  # umask's mode, not 0700
         try:
             yield tmp
         except BaseException:

@@ -83,7 +83,7 @@ def initial_region(grid_region: Region, initial_range: float | None) -> Region:
 # -- seed -------------------------------------------------------------------------------------
 def seed_labels(labeler: Labeler, source: Any, log_ids: Sequence[str],
                 store_dir: str | os.PathLike[str], name: str, round_index: int = 0,
-                progress: bool = True) -> int:
+                progress: bool = True, params: Mapping[str, Any] | None = None) -> int:
     """Label every frame of ``log_ids`` with ``labeler`` into the label store at ``store_dir``.
 
     Args:
@@ -94,6 +94,7 @@ def seed_labels(labeler: Labeler, source: Any, log_ids: Sequence[str],
         name: recorded as the store's ``source`` (the labeler's registered name).
         round_index: recorded as the store's ``round``.
         progress: progress bars per log.
+        params: recorded as the store's ``params`` (the labeler's arguments), or None.
 
     Returns:
         the number of boxes written.
@@ -105,7 +106,8 @@ def seed_labels(labeler: Labeler, source: Any, log_ids: Sequence[str],
     for log_id in log_ids:
         boxes = label_log(labeler, source, log_id, progress=progress)
         store.write(log_id, boxes, timestamps_ns=source.timestamps(log_id),
-                    frame_indices=list(range(len(boxes))), round=round_index, source=name)
+                    frame_indices=list(range(len(boxes))), round=round_index, source=name,
+                    params=params)
         total += sum(len(b) for b in boxes)
     return total
 

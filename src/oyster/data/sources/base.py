@@ -73,10 +73,20 @@ class Source(abc.ABC):
         for i in range(self.num_frames(log_id)):
             yield self._frame(log_id, i)
 
+    def missing_log_reason(self, log_id: str) -> str | None:
+        """Why ``log_id``, not one of :meth:`log_ids`, is not a log, when the source can tell
+        more than "unknown" (e.g. the folder source: the folder is there, its ``poses.parquet``
+        is not); None otherwise. The message names the file."""
+        return None
+
     def check_log(self, log_id: str) -> None:
-        """Raise ``DataError`` naming the known logs if ``log_id`` is not one of them."""
+        """Raise ``DataError`` naming the known logs if ``log_id`` is not one of them (or, where
+        :meth:`missing_log_reason` knows it, the file that is missing)."""
         ids = self.log_ids()
         if log_id not in ids:
+            reason = self.missing_log_reason(log_id)
+            if reason is not None:
+                raise DataError(reason)
             shown = ", ".join(ids[:20]) + (f", … ({len(ids)} logs)" if len(ids) > 20 else "")
             raise DataError(
                 f"{self.name} source has no log {log_id!r}; known logs: {shown or '(none)'}"

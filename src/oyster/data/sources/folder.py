@@ -69,10 +69,16 @@ class FolderSource(IndexedLogSource):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError(f"folder source: root {str(self.root)!r} is not a folder")
-        found = sorted(p.name for p in self.root.iterdir() if (p / "poses.parquet").is_file())
+        # hidden folders are staging folders of unfinished writes (write_log), never logs
+        found = sorted(p.name for p in self.root.iterdir()
+                       if not p.name.startswith(".") and (p / "poses.parquet").is_file())
         if logs is not None:
             logs = list(logs)
             missing = [x for x in logs if x not in found]
+            for x in missing:
+                reason = self.missing_log_reason(x)
+                if reason is not None:
+                    raise DataError(reason)
             if missing:
                 raise DataError(f"folder source {str(self.root)!r}: no log folder(s) {missing} "
                                 f"with a poses.parquet; found: {found}")
@@ -83,6 +89,17 @@ class FolderSource(IndexedLogSource):
 
     def log_ids(self) -> list[str]:
         return list(self._ids)
+
+    def missing_log_reason(self, log_id: str) -> str | None:
+        """Names ``<root>/<log_id>/poses.parquet`` when the log folder exists without it (the
+        file that makes a folder a log)."""
+        folder = self.root / str(log_id)
+        if str(log_id).startswith(".") or not folder.is_dir() \
+                or (folder / "poses.parquet").is_file():
+            return None
+        return (f"{folder / 'poses.parquet'}: file not found (log {log_id!r} of the folder source "
+                f"{str(self.root)!r}): a log folder needs its poses.parquet (timestamp_ns, "
+                "p00..p33), see docs/data.md")
 
     def _log(self, log_id: str) -> tuple[np.ndarray, np.ndarray, list[Path]]:
         """Timestamps, poses and point files of a log (read once)."""
@@ -272,12 +289,12 @@ def _read_gt(path: Path, num_frames: int) -> dict[str, Any] | None:
         cols["num_points"] = cols["num_points"].astype(np.int64)
     order = np.argsort(frame, kind="stable")
     frame = frame[order]
-    starts = np.flatnonzero(np.r_[True, frame[1:] != frame[:-1]])
-    ends = np.r_[starts[1:], len(frame)]
-    out = {}
-    for a, b in zip(starts, ends, strict=True):
-        idx = order[a:b]
-        out[int(frame[a])] = {k: v[idx] for k, v in cols.items()}
+    out: dict[int, dict[str, np.ndarray]] = {}
+    if len(frame):  # a legal, empty gt.parquet (a world without actors) has no row at all
+        starts = np.flatnonzero(np.r_[True, frame[1:] != frame[:-1]])  # each frame's first row
+        ends = np.r_[starts[1:], len(frame)]
+        for a, b in zip(starts, ends, strict=True):
+            out[int(frame[a])] = {k: v[order[a:b]] for k, v in cols.items()}
     columns = tuple(c for c in ("z", "h", "label", "track_id") if c in cols)
     return {"columns": columns, "frames": out}
 
@@ -316,11 +333,18 @@ def write_gt(
         DataError: naming the log, frame and box for a missing or unknown label, boxes with only
             one of ``z``/``h``, or point counts of the wrong length.
     """
+    folder = Path(root) / log_id
+    return _write_gt(folder, boxes_per_frame, num_points,
+                     where=f"write_gt {str(folder / 'gt.parquet')!r}")
+
+
+def _write_gt(folder: Path, boxes_per_frame: Sequence[Boxes | None],
+              num_points: Sequence[Sequence[int] | np.ndarray | None] | None,
+              where: str) -> Path:
+    """:func:`write_gt` into ``folder`` (created if needed); errors start with ``where``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    folder = Path(root) / log_id
-    where = f"write_gt {str(folder / 'gt.parquet')!r}"
     frames = [Boxes.empty() if b is None else b for b in boxes_per_frame]
     if num_points is not None and len(num_points) != len(frames):
         raise DataError(f"{where}: num_points has {len(num_points)} frames, boxes_per_frame "
@@ -379,33 +403,40 @@ def write_log(root: str | os.PathLike, log_id: str, frames: Iterable[Frame],
               with_gt: bool = True) -> Path:
     """Write ``frames`` (time order) as log ``log_id`` under ``root`` in the folder format.
 
-    Each file is written atomically; ``poses.parquet`` (the file that makes the folder a log) is
-    written last, so an interrupted write never leaves a log that reads as complete. The ground
-    truth (when a frame has some and ``with_gt``) goes through :func:`write_gt`, with the frames'
+    The log is written whole or not at all: its files go into a hidden sibling folder
+    (``root/.<log_id>.tmp-*``, which readers skip), and only when every frame is written does that
+    folder replace ``root/<log_id>`` (:func:`oyster.atomic.replacing_dir`; one atomic exchange on
+    Linux). An interrupted write (an error, ``kill -9``) leaves an existing log exactly as it was,
+    never a mix of new frames with the old ``poses.parquet`` and ``gt.parquet``; the leftover
+    folder is removed by the next write of the log. The ground truth (when a frame has some and
+    ``with_gt``) goes through :func:`write_gt`'s checks, with the frames'
     ``meta["gt_num_points"]`` as point counts. Returns the log folder.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    folder = Path(root) / log_id
-    (folder / "points").mkdir(parents=True, exist_ok=True)
-    ts, poses, gts, counts = [], [], [], []
-    for i, frame in enumerate(frames):
-        if frame.index != i:
-            raise DataError(f"write_log {log_id!r}: frames must come in order 0, 1, …; got "
-                            f"frame {frame.index} at position {i}")
-        atomic_write(folder / "points" / f"{i:06d}.npz",
-                     lambda f, fr=frame: np.savez(f, points=fr.points, beam=fr.beam))
-        ts.append(frame.timestamp_ns)
-        poses.append(frame.pose.reshape(16))
-        gts.append(frame.gt)
-        npts = frame.meta.get("gt_num_points")
-        counts.append(None if npts is None or frame.gt is None or len(npts) != len(frame.gt)
-                      else np.asarray(npts, np.int64))
-    if with_gt and any(g is not None for g in gts):
-        write_gt(root, log_id, gts, num_points=counts)
-    pose_arr = np.asarray(poses, dtype=np.float64).reshape(-1, 16)
-    table = pa.table({"timestamp_ns": pa.array(np.asarray(ts, np.int64)),
-                      **{c: pa.array(pose_arr[:, j]) for j, c in enumerate(POSE_COLUMNS)}})
-    atomic_write(folder / "poses.parquet", lambda f: pq.write_table(table, f))
-    return folder
+    from oyster.atomic import replacing_dir
+
+    final = Path(root) / log_id
+    with replacing_dir(final) as folder:
+        (folder / "points").mkdir()
+        ts, poses, gts, counts = [], [], [], []
+        for i, frame in enumerate(frames):
+            if frame.index != i:
+                raise DataError(f"write_log {log_id!r}: frames must come in order 0, 1, …; got "
+                                f"frame {frame.index} at position {i}")
+            atomic_write(folder / "points" / f"{i:06d}.npz",
+                         lambda f, fr=frame: np.savez(f, points=fr.points, beam=fr.beam))
+            ts.append(frame.timestamp_ns)
+            poses.append(frame.pose.reshape(16))
+            gts.append(frame.gt)
+            npts = frame.meta.get("gt_num_points")
+            counts.append(None if npts is None or frame.gt is None or len(npts) != len(frame.gt)
+                          else np.asarray(npts, np.int64))
+        if with_gt and any(g is not None for g in gts):
+            _write_gt(folder, gts, counts, where=f"write_gt {str(final / 'gt.parquet')!r}")
+        pose_arr = np.asarray(poses, dtype=np.float64).reshape(-1, 16)
+        table = pa.table({"timestamp_ns": pa.array(np.asarray(ts, np.int64)),
+                          **{c: pa.array(pose_arr[:, j]) for j, c in enumerate(POSE_COLUMNS)}})
+        atomic_write(folder / "poses.parquet", lambda f: pq.write_table(table, f))
+    return final
