@@ -1,14 +1,19 @@
-"""Tracking speed: frames per second of bidirectional tracking with ~100 boxes per frame.
+"""Tracking speed: frames per second of bidirectional tracking, idle and under a competing load.
 
-Run by hand: ``python benchmarks/bench_tracking.py [--frames 400] [--objects 100]``.
+Run by hand: ``python benchmarks/bench_tracking.py [--frames 400] [--objects 10 100] [--repeat 5]
+[--no-load]``.
 
-The scene: ``--objects`` objects in 10 lanes of a 200 m ring road (one speed per lane, up to
+The scene: ``--objects`` objects in lanes of a 200 m ring road (one speed per lane, up to
 1.5 m per frame, so they never overlap), each detected with probability 0.95 and centre noise
 sigma = 0.1 m, plus 5 false positives per frame, seen from an ego driving 1 m per frame (poses
-applied). Printed: frames/s (frames of the log divided by the wall time of
-``temporal_consistency``, both directions) for the greedy and Hungarian trackers, without NMS,
-for the full refinement, and for a reference measured in the same run: the same tracker with a
-plain one-tracklet-at-a-time Python loop as the greedy matcher. Target: >= 500 frames/s.
+applied); ``--objects 10`` gives ~14.5 boxes per frame. Printed: frames/s (frames of the log
+divided by the wall time of ``temporal_consistency``, both directions) for the greedy and
+Hungarian trackers, without NMS, and for the full refinement; and, as the reference timed in the
+same run (interleaved, median of ``--repeat``), the same tracker with a plain
+one-tracklet-at-a-time Python loop as the greedy matcher: each row's ratio to it is the median
+of the per-repeat ratios. All of it idle and with one busy process per core
+(``bench_iou.competing_load``). Target: >= 2000 frames/s for the greedy tracker at ~10 boxes per
+frame.
 
 ``--quality`` instead measures what filtering and refinement do to seed labels: the ``dbscan``
 labeler on ``--logs`` logs of the synthetic default world (``configs/synthetic.yaml``), then
@@ -20,6 +25,7 @@ seeds with long tracklets refined (r = 100) and both. Seeds are cached in ``--ca
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 
 import numpy as np
@@ -72,32 +78,39 @@ def loop_greedy(rows, cols, dist, shape, priority) -> np.ndarray:
 
 
 def count_nms_calls(frames: list[Boxes], poses: np.ndarray) -> tuple[int, float]:
-    """How many ``oyster.geometry.rotated_nms`` calls one ``temporal_consistency`` makes (one
-    per step at most, both directions sharing it), and their mean number of boxes."""
+    """How many steps of one ``temporal_consistency`` need an exact IoU for their NMS (both
+    directions share the call), and their mean number of candidate pairs. The other steps are
+    settled by the tracker's exact upper bound (``oyster.tracking.greedy.overlap_candidates``)."""
     import oyster.geometry as geometry
 
     sizes: list[int] = []
-    original = geometry.rotated_nms
+    original = geometry.bev_iou_paired
 
-    def counting(bev, *args, **kwargs):
-        sizes.append(len(bev))
-        return original(bev, *args, **kwargs)
+    def counting(a, b):
+        sizes.append(len(a))
+        return original(a, b)
 
-    geometry.rotated_nms = counting
+    geometry.bev_iou_paired = counting
     try:
         temporal_consistency(frames, poses)
     finally:
-        geometry.rotated_nms = original
+        geometry.bev_iou_paired = original
     return len(sizes), float(np.mean(sizes)) if sizes else 0.0
 
 
-def timed(fn, repeat: int = 3) -> float:
-    best = np.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
+def timed_against(runs: dict, reference: str, repeat: int) -> dict[str, tuple[float, float]]:
+    """Per run, (median seconds, median of per-repeat ``t_reference / t_run``), interleaved."""
+    for fn in runs.values():  # warm up
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeat):
+        for name, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    ref = np.asarray(times[reference])
+    return {name: (float(np.median(t)), float(np.median(ref / np.asarray(t))))
+            for name, t in times.items()}
 
 
 def seed_labels(log_ids: list[str], cache: str) -> tuple[object, object]:
@@ -128,7 +141,7 @@ def evaluate(preds_per_log: dict[str, list[Boxes]], gts_per_log: dict[str, list[
              drop_ignored: bool) -> dict[str, float]:
     """Precision, recall and AP (IoU 0.3/0.5, ΔDTC 1.0/0.5 m), all, near and far."""
     from oyster.metrics import DetectionMetrics
-    from oyster.metrics.matching import IGNORED, TP
+    from oyster.metrics.matching import IGNORED, TP, in_bucket
 
     metric = DetectionMetrics(iou_thresholds=(0.3, 0.5), dtc_thresholds=(1.0, 0.5),
                               max_detections=1000)
@@ -148,7 +161,7 @@ def evaluate(preds_per_log: dict[str, list[Boxes]], gts_per_log: dict[str, list[
             tp = outcome[:, i] == TP
             res[f"precision@{crit}{t:g}"] = tp[counted].mean() if counted.any() else float("nan")
             for b, name in enumerate(("0-40m", "40-80m")):
-                sel = counted & (bucket[:, i] == b)
+                sel = counted & in_bucket(bucket[:, i], b)
                 res[f"precision@{crit}{t:g}/{name}"] = tp[sel].mean() if sel.any() else np.nan
     return res
 
@@ -191,8 +204,11 @@ def quality(args: argparse.Namespace) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=400)
-    ap.add_argument("--objects", type=int, default=100)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--objects", type=int, nargs="+", default=[10, 100])
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--no-load", action="store_true", help="idle measurements only")
+    ap.add_argument("--load-seconds", type=float, default=300.0,
+                    help="upper bound on the competing load's life")
     ap.add_argument("--quality", action="store_true", help="seed-label quality, not speed")
     ap.add_argument("--logs", type=int, default=3, help="--quality: number of synthetic logs")
     ap.add_argument("--cache", default="/tmp/oyster_bench_tracking",
@@ -201,30 +217,38 @@ def main() -> None:
     if args.quality:
         quality(args)
         return
-    frames, poses = make_log(args.frames, args.objects)
-    n_boxes = np.mean([len(b) for b in frames])
-    print(f"{args.frames} frames, {n_boxes:.1f} boxes per frame on average; best of {args.repeat}")
-    calls, mean_boxes = count_nms_calls(frames, poses)
-    print(f"rotated_nms calls (steps with a pair whose IoU may exceed 0.1, both directions in "
-          f"one call): {calls} of {args.frames} steps, {mean_boxes:.1f} boxes each on average")
-    runs = {
-        "reference: loop greedy matcher": lambda: temporal_consistency(
-            frames, poses, tracker=OnlineTracker(matcher=loop_greedy)),
-        "greedy (paper), both directions": lambda: temporal_consistency(frames, poses),
-        "hungarian, both directions": lambda: temporal_consistency(frames, poses, "hungarian"),
-        "greedy without NMS (nms_iou=None)": lambda: temporal_consistency(
-            frames, poses, tracker=OnlineTracker(nms_iou=None)),
-        "refine_log (track + filter + refine)": lambda: refine_log(frames, poses),
-    }
-    ref = None
-    for name, fn in runs.items():
-        sec = timed(fn, args.repeat)
-        fps = args.frames / sec
-        ref = ref or fps
-        print(f"  {name:40s} {fps:8.0f} frames/s  ({1e3 * sec / args.frames:.3f} ms/frame, "
-              f"x{fps / ref:.2f} vs reference)")
-    print("target: >= 500 frames/s for the greedy tracker. The gap between 'greedy' and 'greedy "
-          "without NMS' is the time spent in oyster.geometry.rotated_nms calls.")
+    from bench_iou import competing_load
+
+    for objects in args.objects:
+        frames, poses = make_log(args.frames, objects)
+        n_boxes = np.mean([len(b) for b in frames])
+        calls, mean_pairs = count_nms_calls(frames, poses)
+        print(f"\n{args.frames} frames, {objects} objects: {n_boxes:.1f} boxes per frame; "
+              f"NMS steps needing an exact IoU: {calls} of {args.frames}, {mean_pairs:.1f} "
+              f"pairs each; median of {args.repeat}")
+        reference = "reference: loop greedy matcher"
+        runs = {
+            reference: lambda f=frames, p=poses: temporal_consistency(
+                f, p, tracker=OnlineTracker(matcher=loop_greedy)),
+            "greedy (paper), both directions": lambda f=frames, p=poses: temporal_consistency(f, p),
+            "hungarian, both directions": lambda f=frames, p=poses: temporal_consistency(
+                f, p, "hungarian"),
+            "greedy without NMS (nms_iou=None)": lambda f=frames, p=poses: temporal_consistency(
+                f, p, tracker=OnlineTracker(nms_iou=None)),
+            "refine_log (track + filter + refine)": lambda f=frames, p=poses: refine_log(f, p),
+        }
+        conditions = [("idle", contextlib.nullcontext(0))]
+        if not args.no_load:
+            conditions.append(("load", competing_load(args.load_seconds)))
+        for label, ctx in conditions:
+            with ctx as n:
+                tag = label if not n else f"{label}{n}"
+                for name, (sec, ratio) in timed_against(runs, reference, args.repeat).items():
+                    print(f"  {tag:<6} {name:40s} {args.frames / sec:8.0f} frames/s  "
+                          f"({1e3 * sec / args.frames:.3f} ms/frame, x{ratio:.2f} vs reference)")
+    print("target: >= 2000 frames/s for the greedy tracker at ~10 boxes per frame. The gap "
+          "between 'greedy' and 'greedy without NMS' is the per-step NMS: the candidate search "
+          "over all tracklets, the IoU bound and the exact IoU of the few candidate pairs.")
 
 
 if __name__ == "__main__":

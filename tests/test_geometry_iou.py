@@ -328,3 +328,89 @@ def test_mixed_kinds_give_torch_with_promoted_dtype():
     b = torch.tensor([SQUARE], dtype=torch.float64)
     out = bev_iou(a, b)
     assert isinstance(out, torch.Tensor) and out.dtype == torch.float64
+
+
+# ------------------------------------------------------------------ backends and CPU threads
+
+
+def _backend_inputs(seed: int, n: int, dtype) -> tuple[np.ndarray, np.ndarray]:
+    a, b = _pair_sets(seed, n)
+    b[: n // 6] = a[: n // 6]  # identical boxes: shared edges, parallel edges
+    return a.astype(dtype), b.astype(dtype)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_numpy_and_torch_backends_run_the_same_kernel(dtype):
+    # one spec, every implementation: numpy (CPU, no gradient), torch on the CPU, CUDA if present
+    from oyster.geometry._kind import NUMPY, TORCH
+
+    a, b = _backend_inputs(11, 3000, dtype)
+    ref = shapely_iou_paired(a.astype(np.float64), b.astype(np.float64))
+    outs = {"numpy": iou_mod._paired(NUMPY, a, b, True)}
+    outs["torch"] = iou_mod._paired(TORCH, torch.from_numpy(a), torch.from_numpy(b), True).numpy()
+    if torch.cuda.is_available():
+        ta, tb = torch.from_numpy(a).cuda(), torch.from_numpy(b).cuda()
+        outs["cuda"] = iou_mod._paired(TORCH, ta, tb, True).cpu().numpy()
+    atol = 1e-9 if dtype == np.float64 else 2e-5
+    for name, out in outs.items():
+        assert out.dtype == dtype, name
+        np.testing.assert_allclose(out, ref, rtol=0, atol=atol, err_msg=name)
+    # the same operations in the same dtype: only cos/sin and reduction order may differ
+    np.testing.assert_allclose(outs["numpy"], outs["torch"], rtol=0,
+                               atol=1e-12 if dtype == np.float64 else 2e-6)
+
+
+def test_cpu_tensors_without_gradient_go_through_numpy_and_come_back_as_tensors():
+    from oyster.geometry._kind import NUMPY, TORCH, as_arrays
+
+    a = torch.tensor([SQUARE], dtype=torch.float32)
+    assert as_arrays(a, a, names=("a", "b"))[1] is NUMPY
+    assert as_arrays(a.requires_grad_(True), a, names=("a", "b"))[1] is TORCH
+    with torch.no_grad():
+        assert as_arrays(a, a, names=("a", "b"))[1] is NUMPY
+    out = bev_iou(a.detach(), a.detach())
+    assert isinstance(out, torch.Tensor) and out.dtype == torch.float32 and out.item() == 1.0
+
+
+def test_numpy_inputs_keep_the_dtype_rules():
+    box = np.array([SQUARE])
+    assert bev_iou(box.astype(np.float16), box.astype(np.float16)).dtype == np.float32
+    assert bev_iou(box.astype(np.float32), box).dtype == np.float64
+    assert bev_iou(box.astype(np.int64), box.astype(np.float32)).dtype == np.float64
+    assert bev_iou_paired([SQUARE], [SQUARE]).dtype == np.float64  # lists are numpy input
+
+
+def test_calls_leave_the_torch_thread_count_alone():
+    from oyster.geometry import rotated_nms
+
+    before = torch.get_num_threads()
+    a, b = _pair_sets(12, 500)
+    ta = torch.tensor(a, requires_grad=True)  # the torch path, on the CPU
+    bev_iou_paired(ta, torch.tensor(b)).sum().backward()
+    bev_iou(a, b)
+    rotated_nms(a, np.linspace(1.0, 0.0, len(a)), 0.1)
+    assert torch.get_num_threads() == before
+
+
+def test_cpu_threads_sizes_the_work_and_restores_on_error():
+    from oyster.geometry._kind import WORK_PER_THREAD, cpu_threads
+
+    before = torch.get_num_threads()
+    with cpu_threads("cpu", 1000):
+        assert torch.get_num_threads() == 1
+    with cpu_threads("cpu", before * WORK_PER_THREAD):  # enough work for every thread: no change
+        assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError), cpu_threads("cpu", 10):
+        raise RuntimeError("boom")
+    assert torch.get_num_threads() == before
+    with cpu_threads("cuda", 10):  # other devices: nothing to size
+        assert torch.get_num_threads() == before
+
+
+def test_small_calls_on_a_few_boxes_match_shapely():
+    # the tracker's calls: a handful of pairs, parallel (same heading) and crossing ones
+    a = np.array([[0.0, 0.0, 4.0, 2.0, 0.0], [10.0, 5.0, 4.5, 1.9, np.pi], [3, 3, 1.0, 1.0, 0]])
+    b = np.array([[1.0, 0.5, 4.0, 2.0, 0.0], [10.5, 5.2, 4.5, 1.9, 0.0], [3.2, 3.1, 1, 1, 0.7]])
+    for dtype, atol in ((np.float64, 1e-12), (np.float32, 1e-6)):
+        np.testing.assert_allclose(bev_iou_paired(a.astype(dtype), b.astype(dtype)),
+                                   shapely_iou_paired(a, b), rtol=0, atol=atol)

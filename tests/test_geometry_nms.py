@@ -92,3 +92,36 @@ def test_blocked_prefilter_gives_the_same_result(monkeypatch):
     monkeypatch.setattr(iou_mod, "FILTER_PAIRS", 50)  # blocks of one row: the i < j offset matters
     monkeypatch.setattr(iou_mod, "KERNEL_PAIRS", 7)
     assert rotated_nms(bev, scores, 0.1).tolist() == expected
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_nms_over_pairs_equals_rotated_nms(seed):
+    # a caller that knows the IoU of the pairs that can exceed the threshold gets rotated_nms
+    from oyster.geometry import bev_iou
+    from oyster.geometry.nms import nms_over_pairs
+
+    bev, scores = _clustered_scene(20 + seed)
+    iou = np.asarray(bev_iou(bev, bev))
+    i, j = np.nonzero(np.triu(iou > 0.0, 1))  # every overlapping pair, listed once
+    order = np.random.default_rng(seed).permutation(len(i))  # in any order, either way round
+    i, j = i[order], j[order]
+    flip = np.arange(len(i)) % 2 == 1
+    i[flip], j[flip] = j[flip], i[flip]
+    for thr in (0.1, 0.5):
+        keep = nms_over_pairs(scores, np.stack([i, j], 1), iou[i, j], thr)
+        expected = np.zeros(len(bev), bool)
+        expected[rotated_nms(bev, scores, thr)] = True
+        np.testing.assert_array_equal(keep, expected)
+    assert nms_over_pairs(scores, np.zeros((0, 2), np.int64), np.zeros(0), 0.1).all()
+
+
+def test_numpy_and_torch_nms_agree():
+    from oyster.geometry._kind import NUMPY, TORCH
+    from oyster.geometry.nms import _nms
+
+    bev, scores = _clustered_scene(30)
+    want = _nms(NUMPY, bev, scores, 0.1, 40, 12).tolist()
+    got = _nms(TORCH, torch.from_numpy(bev), torch.from_numpy(scores), 0.1, 40, 12)
+    assert got.dtype == torch.int64 and got.tolist() == want
+    assert rotated_nms(torch.from_numpy(bev).requires_grad_(True), torch.from_numpy(scores), 0.1,
+                       40, 12).tolist() == want

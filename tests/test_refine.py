@@ -260,8 +260,8 @@ def test_refine_picture_of_a_log_shorter_than_q_warns_and_draws(tmp_path, capsys
     crashed with an IndexError in the legend (no box of the log is kept: 4 frames give m̃ <= 3
     < q = 6), and ignored every box without a word."""
     from oyster.cli import main
-    from oyster.selftrain.steps import min_frames_for_kept
     from oyster.labelstore import LabelStore
+    from oyster.selftrain.steps import min_frames_for_kept
 
     sim = tmp_path / "sim"
     assert main(["simulate", "--out", str(sim), "--logs", "1", "--frames", "4",

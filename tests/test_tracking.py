@@ -15,7 +15,7 @@ from oyster.structures import Boxes
 from oyster.tracking import (
     OnlineTracker,
     dense_pairs,
-    greedy_match,
+    greedy_distance_match,
     hungarian_match,
     temporal_consistency,
     track_log,
@@ -275,13 +275,13 @@ def _greedy_reference(dist, priority, gate):
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_greedy_match_equals_sequential_loop(seed):
+def test_greedy_distance_match_equals_sequential_loop(seed):
     rng = np.random.default_rng(seed)
     k, d = rng.integers(0, 9, 2)
     # few distinct values so that many tracklets want the same detection
     dist = rng.integers(0, 8, (k, d)).astype(float) + rng.uniform(0, 1e-3, (k, d))
     priority = rng.permutation(k)
-    got = greedy_match(*dense_pairs(dist, 5.0), dist.shape, priority)
+    got = greedy_distance_match(*dense_pairs(dist, 5.0), dist.shape, priority)
     np.testing.assert_array_equal(got, _greedy_reference(dist, priority, 5.0))
 
 
@@ -310,7 +310,7 @@ def test_hungarian_match_is_optimal_among_gated_assignments(seed):
 def test_registry_builds_both_trackers():
     g = TRACKERS.build("greedy", max_distance=3.0)
     h = TRACKERS.build("hungarian")
-    assert g.matcher is greedy_match and g.max_distance == 3.0
+    assert g.matcher is greedy_distance_match and g.max_distance == 3.0
     assert h.matcher is hungarian_match
 
 
@@ -355,11 +355,11 @@ def test_overlap_candidates_never_miss_a_pair_above_threshold(seed):
 
 
 def test_sparse_and_dense_candidate_pairs_agree():
-    from oyster.tracking.greedy import candidate_pairs
+    from oyster.tracking.greedy import candidate_pairs_by_centre_distance
 
     rng = np.random.default_rng(5)
-    a, b = rng.uniform(0, 60, (120, 2)), rng.uniform(0, 60, (90, 2))  # k-d tree path
-    rows, cols, dist = candidate_pairs(a, b, 5.0)
+    a, b = rng.uniform(0, 60, (120, 2)), rng.uniform(0, 60, (90, 2))  # sweep path
+    rows, cols, dist = candidate_pairs_by_centre_distance(a, b, 5.0)
     want = dense_pairs(np.hypot(*(a[:, None] - b[None]).transpose(2, 0, 1)), 5.0)
     got = sorted(zip(rows.tolist(), cols.tolist(), np.round(dist, 9).tolist(), strict=True))
     ref = sorted(zip(want[0].tolist(), want[1].tolist(), np.round(want[2], 9).tolist(),
@@ -400,3 +400,91 @@ def test_lockstep_passes_equal_separate_passes(name):
     no_nms = OnlineTracker(nms_iou=None, matcher=name).track(a)
     assert len(no_nms.tracklets) != len(alone[0].tracklets) or any(
         len(p) != len(q) for p, q in zip(no_nms.tracklets, alone[0].tracklets, strict=True))
+
+
+def test_grouped_candidate_pairs_equal_one_search_per_group():
+    from oyster.tracking import greedy
+
+    rng = np.random.default_rng(6)
+    for k, d in ((40, 12), (300, 80)):  # dense and sweep paths
+        a, b = rng.uniform(-30, 30, (k, 2)), rng.uniform(-30, 30, (d, 2))
+        ga, gb = rng.integers(0, 3, k), rng.integers(0, 3, d)
+        rows, cols, dist = greedy.candidate_pairs_by_centre_distance(a, b, 5.0, ga, gb)
+        assert (np.diff(rows) >= 0).all()  # sorted by row
+        want = set()
+        for g in range(3):
+            ia, ib = np.flatnonzero(ga == g), np.flatnonzero(gb == g)
+            r, c, _ = greedy.candidate_pairs_by_centre_distance(a[ia], b[ib], 5.0)
+            want |= set(zip(ia[r].tolist(), ib[c].tolist(), strict=True))
+        assert set(zip(rows.tolist(), cols.tolist(), strict=True)) == want
+        np.testing.assert_allclose(dist, np.hypot(*(a[rows] - b[cols]).T), rtol=1e-15)
+
+
+@pytest.mark.parametrize("n", [5, 60, 400])  # all pairs / sweep
+def test_pairs_within_reach_equal_brute_force(n):
+    from oyster.tracking.greedy import _pairs_within
+
+    rng = np.random.default_rng(n)
+    xy = rng.uniform(-50, 50, (n, 2))
+    reach = rng.uniform(0.5, 4.0, n)
+    groups = rng.integers(0, 2, n)
+    d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1))
+    for g in (None, groups):
+        near = d < reach[:, None] + reach[None, :]
+        if g is not None:
+            near &= g[:, None] == g[None, :]
+        want = set(zip(*np.nonzero(np.triu(near, 1)), strict=True))
+        i, j = _pairs_within(xy, reach, g)
+        assert (i < j).all() and set(zip(i.tolist(), j.tolist(), strict=True)) == want
+
+
+@pytest.mark.parametrize("name", TRACKER_NAMES)
+def test_lockstep_of_three_sequences_of_different_lengths(name):
+    trk = TRACKERS.build(name)
+    seqs = [_noisy_scene(3, t=9), _noisy_scene(4, t=20)[::-1], [], _noisy_scene(5, t=1)]
+    ids = [None, np.arange(20)[::-1], None, None]
+    together = trk.track_many(seqs, ids)
+    for seq, fid, x in zip(seqs, ids, together, strict=True):
+        y = trk.track(seq, fid)
+        assert len(x.consistency) == len(seq)
+        for u, v in zip(x.consistency + x.track_id, y.consistency + y.track_id, strict=True):
+            np.testing.assert_array_equal(u, v)
+        assert [(p.track_id, p.frames.tolist()) for p in x.tracklets] == [
+            (q.track_id, q.frames.tolist()) for q in y.tracklets]
+
+
+def test_log_frame_in_one_pass_equals_frame_by_frame():
+    from oyster.geometry.transforms import se2_from_se3, wrap_angle
+    from oyster.tracking.consistency import to_log_frame
+
+    rng = np.random.default_rng(8)
+    poses = np.stack([se3_from_xyz_yaw(*rng.uniform(-1e3, 1e3, 3), rng.uniform(-4, 4))
+                      for _ in range(6)])
+    frames = [Boxes.from_bev(np.column_stack([rng.uniform(-50, 50, (m, 2)), np.full((m, 2), 2.0),
+                                              rng.uniform(-3, 3, m)]).reshape(-1, 5))
+              for m in (3, 0, 5, 1, 0, 4)]
+    got = to_log_frame(frames, poses)
+    inv0 = invert_rigid(poses[0])
+    for boxes, pose, out in zip(frames, poses, got, strict=True):
+        se2 = se2_from_se3(inv0 @ pose)
+        bev = boxes.bev.astype(np.float64)
+        xy = bev[:, :2] @ se2[:2, :2].T + se2[:2, 2]
+        yaw = wrap_angle(bev[:, 4] + np.arctan2(se2[1, 0], se2[0, 0]))
+        np.testing.assert_allclose(out, np.column_stack([xy, bev[:, 2:4], yaw]), atol=1e-9)
+
+
+def test_batched_rigidity_check_equals_is_rigid():
+    from oyster.geometry.transforms import is_rigid
+    from oyster.tracking.consistency import _rigid_poses
+
+    rng = np.random.default_rng(9)
+    poses = np.stack([se3_from_xyz_yaw(*rng.uniform(-10, 10, 3), rng.uniform(-3, 3))
+                      for _ in range(12)])
+    poses[1, 0, 0] += 1e-3  # not orthonormal
+    poses[2, 0, 0] += 1e-5  # within tolerance
+    poses[3, 3, 2] = 0.5  # bad bottom row
+    poses[4, 1, 3] = np.nan
+    poses[5, :3, :3] *= -1.0  # det -1
+    poses[6, 2, 3] = 1e7  # far away is fine
+    np.testing.assert_array_equal(_rigid_poses(poses), [is_rigid(p) for p in poses])
+    assert _rigid_poses(np.zeros((0, 4, 4))).shape == (0,)

@@ -26,6 +26,12 @@ def test_box_corners_hand_computed():
     np.testing.assert_allclose(c[0], [[0, 4], [0, 0], [2, 0], [2, 4]], atol=1e-12)
 
 
+def test_box_corners_is_the_one_geometry_definition():
+    import oyster.geometry
+
+    assert box_corners is oyster.geometry.box_corners
+
+
 def test_bev_png_has_gt_orange_and_detections_purple(tmp_path):
     import matplotlib.image as mpimg
 

@@ -26,10 +26,6 @@ from oyster.errors import ConfigError, DataError
 from oyster.registry import REFINERS
 from oyster.structures import Boxes
 
-# Corner signs (along heading, across it) in the order of ``oyster.geometry.box_corners``:
-# front-left, rear-left, rear-right, front-right.
-CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
-
 
 def _require(boxes_per_frame: Sequence[Boxes], columns: Sequence[str], who: str) -> None:
     for t, b in enumerate(boxes_per_frame):
@@ -44,7 +40,8 @@ def _require(boxes_per_frame: Sequence[Boxes], columns: Sequence[str], who: str)
 
 
 def nearest_corner(bev: np.ndarray) -> np.ndarray:
-    """``(N,) int64`` index (box_corners order) of each box's corner nearest to the origin.
+    """``(N,) int64`` index (``oyster.geometry.box_corners`` order) of each box's corner nearest
+    to the origin.
 
     Args:
         bev: ``(N, 5)`` boxes ``x, y, l, w, yaw`` in the ego frame (metres, radians).
@@ -67,9 +64,11 @@ def corner_aligned_resize(bev: np.ndarray, length: np.ndarray, width: np.ndarray
     Returns:
         ``(N, 5) float64`` resized boxes: same heading, the kept corner at the same place.
     """
+    from oyster.geometry.boxes import CORNER_SIGNS
+
     bev = np.asarray(bev, dtype=np.float64).reshape(-1, 5)
     corner = nearest_corner(bev) if corner is None else np.asarray(corner, np.int64)
-    signs = CORNER_SIGNS[corner]  # (N, 2)
+    signs = np.asarray(CORNER_SIGNS)[corner]  # (N, 2) along heading, across it
     c, s = np.cos(bev[:, 4]), np.sin(bev[:, 4])
     # anchor = centre + R(yaw)·(σ_l l/2, σ_w w/2) must stay put with the new size (L, W):
     # new centre = anchor − R(yaw)·(σ_l L/2, σ_w W/2) = centre + R(yaw)·(σ_l (l−L)/2, σ_w (w−W)/2)

@@ -37,22 +37,25 @@ def _as_bev(boxes: Boxes | np.ndarray | None, what: str) -> tuple[np.ndarray, np
     return arr[:, :5], None
 
 
-def box_corners(bev: np.ndarray) -> np.ndarray:
-    """``(N, 4, 2)`` BEV corners of ``(N, 5)`` boxes, counter-clockwise from front-left."""
-    x, y, l, w, yaw = (bev[:, i:i + 1] for i in range(5))
-    lx = np.array([[1, -1, -1, 1]]) * l / 2
-    ly = np.array([[1, 1, -1, -1]]) * w / 2
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([x + c * lx - s * ly, y + s * lx + c * ly], axis=2)
+def __getattr__(name: str) -> Any:
+    # ``oyster.viz.box_corners`` is oyster.geometry.box_corners (the one corner definition),
+    # resolved on first use so that importing this module does not import torch.
+    if name == "box_corners":
+        from oyster.geometry import box_corners
+
+        return box_corners
+    raise AttributeError(f"module 'oyster.viz' has no attribute {name!r}")
 
 
 def _draw_boxes(ax: Any, bev: np.ndarray, color: str, label: str, linestyle: str = "-",
                 width: float = 1.2) -> None:
     from matplotlib.collections import LineCollection
 
+    from oyster.geometry import box_corners
+
     if len(bev) == 0:
         return
-    corners = box_corners(bev)
+    corners = box_corners(bev)  # front-left, rear-left, rear-right, front-right
     # Rectangle outlines plus a heading tick from the centre to the front edge's midpoint.
     loops = np.concatenate([corners, corners[:, :1]], axis=1)
     front = (corners[:, 0] + corners[:, 3]) / 2

@@ -3,8 +3,10 @@
 Every function accepts numpy arrays or torch tensors (CPU or CUDA, float32 or float64) of BEV boxes
 ``(N, 5) [x, y, l, w, yaw]`` and returns the same kind. Definitions: ``docs/geometry.md``.
 
-The box functions are written in torch; they are imported on first use so that ``import oyster``
-(which needs only the numpy transforms below) does not pay for importing torch.
+The box functions are written once against an array namespace and run in numpy (CPU data without
+gradient) or torch (CUDA, autograd); see :mod:`oyster.geometry._kind`. They are imported on first
+use so that ``import oyster`` (which needs only the numpy transforms below) does not pay for
+importing torch.
 """
 
 from __future__ import annotations

@@ -1,32 +1,47 @@
 """Box corners and point-in-box tests for BEV boxes ``(N, 5) [x, y, l, w, yaw]``.
 
 Every public function accepts numpy arrays or torch tensors (CPU or CUDA, float32 or float64) and
-returns the same kind; the maths is written once, in torch (``_*_t`` functions, tensors in and out).
+returns the same kind. The corners are written once, against the array namespace of
+:mod:`oyster.geometry._kind` (numpy for CPU data without gradient, else torch); the point-in-box
+tests in torch (``_*_t`` functions, tensors in and out), on threads sized to the work.
+
+:data:`CORNER_SIGNS` and :func:`box_corners` are the one definition of the corner order in the
+package: the IoU kernel, the refinement's corner anchoring and the pictures all use them.
 """
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import torch
 
-from oyster.geometry._kind import Array, as_tensors, check_boxes, check_points
+from oyster.geometry._kind import (
+    Array,
+    as_arrays,
+    as_tensors,
+    check_boxes,
+    check_points,
+    cpu_threads,
+)
 
 # Point-in-box work is chunked over points so that one chunk holds at most this many (point, box)
 # pairs (a few tens of MB of temporaries), whatever P * M is.
 PAIRS_PER_CHUNK = 1 << 22
 
 # Corner signs in the box frame (along heading, across it): front-left, rear-left, rear-right,
-# front-right, i.e. counter-clockwise starting at (+l/2, +w/2).
-_CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
+# front-right, i.e. counter-clockwise starting at (+l/2, +w/2). Index k is corner k of
+# :func:`box_corners`.
+CORNER_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0))
 
 
-def corners_t(bev: torch.Tensor) -> torch.Tensor:
-    """``(N, 5)`` boxes -> ``(N, 4, 2)`` corners (tensor maths, differentiable)."""
-    signs = torch.tensor(_CORNER_SIGNS, dtype=bev.dtype, device=bev.device)  # (4, 2)
+def _corners(xp: SimpleNamespace, bev: Array) -> Array:
+    """``(N, 5)`` boxes -> ``(N, 4, 2)`` corners in the backend ``xp`` (differentiable in torch)."""
+    signs = xp.constant(CORNER_SIGNS, bev)  # (4, 2)
     half = 0.5 * bev[:, None, 2:4] * signs  # (N, 4, 2) offsets in the box frame
-    c, s = torch.cos(bev[:, 4:5]), torch.sin(bev[:, 4:5])  # (N, 1)
+    c, s = xp.cos(bev[:, 4:5]), xp.sin(bev[:, 4:5])  # (N, 1)
     x = bev[:, None, 0] + c * half[..., 0] - s * half[..., 1]
     y = bev[:, None, 1] + s * half[..., 0] + c * half[..., 1]
-    return torch.stack((x, y), dim=-1)
+    return xp.stack((x, y), -1)
 
 
 def box_corners(bev: Array) -> Array:
@@ -37,10 +52,11 @@ def box_corners(bev: Array) -> Array:
 
     Returns:
         ``(N, 4, 2)`` same kind and dtype: x, y of front-left, rear-left, rear-right, front-right,
-        i.e. counter-clockwise starting at ``(+l/2, +w/2)`` in the box frame.
+        i.e. counter-clockwise starting at ``(+l/2, +w/2)`` in the box frame
+        (:data:`CORNER_SIGNS`).
     """
-    kind, (b,) = as_tensors(bev, names=("bev",))
-    return kind.out(corners_t(check_boxes(b, "bev")))
+    kind, xp, (b,) = as_arrays(bev, names=("bev",))
+    return kind.out(_corners(xp, check_boxes(b, "bev")))
 
 
 def _local_xy(xy: torch.Tensor, bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,9 +80,12 @@ def points_in_boxes_t(points: torch.Tensor, bev: torch.Tensor) -> torch.Tensor:
     """Tensor version of :func:`points_in_boxes`: ``(P, M)`` bool."""
     xy = points[:, :2]
     step = _chunk_size(bev.shape[0])
-    if xy.shape[0] <= step:
-        return _inside_chunk(xy, bev)
-    return torch.cat([_inside_chunk(xy[i : i + step], bev) for i in range(0, xy.shape[0], step)])
+    with cpu_threads(xy.device, min(xy.shape[0], step) * bev.shape[0]):
+        if xy.shape[0] <= step:
+            return _inside_chunk(xy, bev)
+        return torch.cat(
+            [_inside_chunk(xy[i : i + step], bev) for i in range(0, xy.shape[0], step)]
+        )
 
 
 def points_in_boxes(points: Array, bev: Array) -> Array:
@@ -101,9 +120,10 @@ def points_in_boxes_index(points: Array, bev: Array) -> Array:
     if b.shape[0] == 0:
         return kind.out(out)
     step = _chunk_size(b.shape[0])
-    for i in range(0, p.shape[0], step):
-        inside = _inside_chunk(p[i : i + step, :2], b)
-        # argmax over a bool row returns the first True; rows with none are reset to -1
-        first = inside.to(torch.uint8).argmax(dim=1)
-        out[i : i + step] = torch.where(inside.any(dim=1), first, torch.full_like(first, -1))
+    with cpu_threads(p.device, min(p.shape[0], step) * b.shape[0]):
+        for i in range(0, p.shape[0], step):
+            inside = _inside_chunk(p[i : i + step, :2], b)
+            # argmax over a bool row returns the first True; rows with none are reset to -1
+            first = inside.to(torch.uint8).argmax(dim=1)
+            out[i : i + step] = torch.where(inside.any(dim=1), first, torch.full_like(first, -1))
     return kind.out(out)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from oyster.geometry._kind import Array, as_tensors, check_boxes
+from oyster.geometry._kind import Array, as_tensors, check_boxes, cpu_threads
 
 
 def dtc_t(bev: torch.Tensor) -> torch.Tensor:
@@ -38,7 +38,8 @@ def dtc(bev: Array) -> Array:
         point of the box rectangle, 0 when the origin is inside (boundary included).
     """
     kind, (b,) = as_tensors(bev, names=("bev",))
-    return kind.out(dtc_t(check_boxes(b, "bev")))
+    with cpu_threads(b.device, b.shape[0]):
+        return kind.out(dtc_t(check_boxes(b, "bev")))
 
 
 def delta_dtc(a: Array, b: Array) -> Array:
@@ -51,5 +52,6 @@ def delta_dtc(a: Array, b: Array) -> Array:
         ``(N, M)`` metres, same kind as the inputs (torch if either is a tensor).
     """
     kind, (ta, tb) = as_tensors(a, b, names=("a", "b"))
-    da, db = dtc_t(check_boxes(ta, "a")), dtc_t(check_boxes(tb, "b"))
-    return kind.out((da[:, None] - db[None, :]).abs())
+    with cpu_threads(ta.device, ta.shape[0] * tb.shape[0]):
+        da, db = dtc_t(check_boxes(ta, "a")), dtc_t(check_boxes(tb, "b"))
+        return kind.out((da[:, None] - db[None, :]).abs())

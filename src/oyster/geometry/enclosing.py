@@ -12,24 +12,33 @@ from __future__ import annotations
 
 import torch
 
-from oyster.geometry._kind import Array, as_tensors
-from oyster.geometry.boxes import corners_t
+from oyster.geometry._kind import TORCH, Array, as_tensors, cpu_threads
+from oyster.geometry.boxes import _corners
 from oyster.geometry.iou import _check_paired, intersection_area_paired_t
 
 _TOL_ULPS = 16.0
 
 
 def enclosing_area_paired_t(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Tensor version of :func:`enclosing_area_paired`: ``(K, 5)`` twice -> ``(K,)``."""
+    """Tensor version of :func:`enclosing_area_paired`: ``(K, 5)`` twice -> ``(K,)``.
+
+    Torch only (on the CPU on threads sized to its ``(K, 8, 8)`` temporaries).
+    """
     k = a.shape[0]
     if k == 0:
         return a.new_zeros(0)
+    with cpu_threads(a.device, 64 * k):
+        return _enclosing_area(a, b)
+
+
+def _enclosing_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    k = a.shape[0]
     # corners relative to A's centre: float32 stays accurate far from the ego origin, and corners
     # shared by the two boxes come out (nearly) equal
     zero = torch.zeros_like(a[:, :2])
     a_local = torch.cat((zero, a[:, 2:]), dim=1)
     b_local = torch.cat((b[:, :2] - a[:, :2], b[:, 2:]), dim=1)
-    pts = torch.cat((corners_t(a_local), corners_t(b_local)), dim=1)  # (K, 8, 2)
+    pts = torch.cat((_corners(TORCH, a_local), _corners(TORCH, b_local)), dim=1)  # (K, 8, 2)
     rows = torch.arange(k, device=a.device)
     with torch.no_grad():
         p = pts.detach()

@@ -9,49 +9,65 @@ order: a box is kept unless a kept box before it overlaps it with IoU strictly g
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import torch
 
 from oyster.errors import DataError
-from oyster.geometry._kind import Array, as_tensors, check_boxes
-from oyster.geometry.iou import bev_iou_paired_t, candidate_pairs
+from oyster.geometry._kind import NUMPY, TORCH, Array, as_arrays, check_boxes, to_numpy
+from oyster.geometry.iou import _paired, candidate_pairs_by_aabb
 
 # Up to this many boxes NMS evaluates every pair directly instead of pre-filtering.
 SMALL_K = 16
 
 
-def rotated_nms_t(
-    bev: torch.Tensor,
-    scores: torch.Tensor,
+def _nms(
+    xp: SimpleNamespace,
+    bev: Array,
+    scores: Array,
     iou_threshold: float,
-    pre_max: int | None = None,
-    post_max: int | None = None,
-) -> torch.Tensor:
-    """Tensor version of :func:`rotated_nms`: kept indices, ``(K,)`` int64 on ``bev``'s device."""
+    pre_max: int | None,
+    post_max: int | None,
+) -> Array:
+    """Kept indices ``(K,)`` int64 of the backend ``xp`` (numpy, or torch on ``bev``'s device)."""
     # stable sort on -score: equal scores keep index order, so ties go to the lower index
-    order = torch.sort(-scores, stable=True).indices
+    order = xp.argsort_desc(scores)
     if pre_max is not None:
         order = order[:pre_max]
-    k = order.numel()
+    k = order.shape[0]
     limit = k if post_max is None else min(post_max, k)
     if k == 0 or limit == 0:
         return order[:0]
     boxes = bev[order]
     # IoU only where it matters: pairs (i, j), i < j in score order, with overlapping bounding boxes
-    over_t = torch.zeros((k, k), dtype=torch.bool, device=bev.device)
-    with torch.no_grad():
+    over_x = xp.zeros_bool((k, k), boxes)
+    with xp.no_grad():
         if k <= SMALL_K:
             # A handful of boxes (the tracker's per-frame NMS): the pre-filter's own per-call
             # overhead exceeds what it saves, so take every pair i < j.
-            blocks = [tuple(torch.triu_indices(k, k, 1, device=bev.device))]
+            blocks = [xp.triu_pairs(k, boxes)]
         else:
-            blocks = candidate_pairs(boxes, boxes, upper=True)
+            blocks = candidate_pairs_by_aabb(boxes, boxes, upper=True)
         for ii, jj in blocks:
-            if ii.numel():
-                over_t[ii, jj] = bev_iou_paired_t(boxes[ii], boxes[jj]) > iou_threshold
-    over = over_t.cpu().numpy()
-    # the greedy pass is inherently sequential; it loops over kept boxes only, each step one
-    # vectorised OR of a boolean row
+            if ii.shape[0]:
+                over_x[ii, jj] = _paired(xp, boxes[ii], boxes[jj], True) > iou_threshold
+    kept = _greedy_pass(over_x if xp.is_numpy else over_x.cpu().numpy(), limit)
+    if xp.is_numpy:
+        return order[kept]
+    return order[torch.as_tensor(kept, device=order.device)]
+
+
+def _greedy_pass(over: np.ndarray, limit: int | None = None) -> np.ndarray:
+    """The greedy walk of NMS: ``(K,)`` int64 positions kept, ascending.
+
+    ``over``: ``(K, K)`` bool in score order, ``over[i, j]`` (``i < j``) when box ``i`` would
+    suppress box ``j`` (their IoU is above the threshold). Position ``i`` is kept unless a kept
+    position before it suppresses it; the walk stops after ``limit`` kept. It is inherently
+    sequential; it loops over kept boxes only, each step one vectorised OR of a boolean row.
+    """
+    k = len(over)
+    limit = k if limit is None else limit
     suppressed = np.zeros(k, dtype=bool)
     kept: list[int] = []
     for i in range(k):
@@ -61,8 +77,61 @@ def rotated_nms_t(
         if len(kept) == limit:
             break
         suppressed |= over[i]
-    idx = torch.as_tensor(kept, dtype=torch.int64, device=order.device)
-    return order[idx]
+    return np.asarray(kept, dtype=np.int64)
+
+
+def nms_over_pairs(scores: np.ndarray, pairs: np.ndarray, iou: np.ndarray,
+                   iou_threshold: float) -> np.ndarray:
+    """Greedy NMS for a caller that knows the IoU of every pair that can exceed the threshold.
+
+    The result is that of :func:`rotated_nms` (same order, ties, strict threshold) on boxes whose
+    pairs not listed in ``pairs`` all have IoU ``<= iou_threshold``; boxes in no pair are kept.
+    This lets a caller with a cheap exact pre-filter (the tracker's) compute the IoU of its few
+    candidate pairs with :func:`oyster.geometry.bev_iou_paired` and skip the all-pairs work.
+
+    Args:
+        scores: ``(N,)`` scores (higher first), numpy.
+        pairs: ``(P, 2)`` int indices into ``scores``, each unordered pair at most once.
+        iou: ``(P,)`` IoU of each pair.
+        iou_threshold: a box is suppressed by a kept, higher-ranked box if their IoU is ``>``.
+
+    Returns:
+        ``(N,)`` bool: which boxes are kept.
+    """
+    keep = np.ones(len(scores), bool)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if len(pairs) == 0:
+        return keep
+    cand, local = np.unique(pairs, return_inverse=True)
+    local = local.reshape(-1, 2)
+    order = np.argsort(-np.asarray(scores)[cand], kind="stable")  # ties: lower index first
+    rank = np.empty(len(cand), np.int64)
+    rank[order] = np.arange(len(cand))
+    ri, rj = rank[local[:, 0]], rank[local[:, 1]]
+    over = np.zeros((len(cand), len(cand)), bool)
+    hit = np.asarray(iou) > iou_threshold
+    over[np.minimum(ri, rj)[hit], np.maximum(ri, rj)[hit]] = True
+    kept = np.zeros(len(cand), bool)
+    kept[_greedy_pass(over)] = True
+    keep[cand[order]] = kept
+    return keep
+
+
+def rotated_nms_t(
+    bev: torch.Tensor,
+    scores: torch.Tensor,
+    iou_threshold: float,
+    pre_max: int | None = None,
+    post_max: int | None = None,
+) -> torch.Tensor:
+    """Tensor version of :func:`rotated_nms`: kept indices, ``(K,)`` int64 on ``bev``'s device.
+
+    CPU tensors are computed on in numpy (NMS needs no gradient), CUDA tensors in torch.
+    """
+    if bev.device.type != "cpu":
+        return _nms(TORCH, bev, scores, iou_threshold, pre_max, post_max)
+    b, s = to_numpy(bev, scores)
+    return torch.from_numpy(_nms(NUMPY, b, s, iou_threshold, pre_max, post_max))
 
 
 def rotated_nms(
@@ -85,9 +154,9 @@ def rotated_nms(
         ``(K,)`` int64 indices into ``bev``, in descending score order (ties: lower index first),
         same kind as ``bev`` (numpy or a tensor on its device).
     """
-    kind, (b, s) = as_tensors(bev, scores, names=("bev", "scores"))
+    kind, xp, (b, s) = as_arrays(bev, scores, names=("bev", "scores"), grad=False)
     b = check_boxes(b, "bev")
-    s = s.reshape(-1) if s.ndim == 0 or s.numel() == 0 else s
+    s = s.reshape(-1) if s.ndim == 0 or 0 in tuple(s.shape) else s
     if s.ndim != 1 or s.shape[0] != b.shape[0]:
         raise DataError(
             f"geometry.rotated_nms: scores must have shape ({b.shape[0]},) to match bev, "
@@ -100,4 +169,4 @@ def rotated_nms(
             )
     pre = None if pre_max is None else int(pre_max)
     post = None if post_max is None else int(post_max)
-    return kind.out(rotated_nms_t(b, s, float(iou_threshold), pre, post))
+    return kind.out(_nms(xp, b, s, float(iou_threshold), pre, post))

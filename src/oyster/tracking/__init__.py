@@ -21,7 +21,12 @@ from oyster.tracking.greedy import (
     TrackingResult,
     Tracklet,
 )
-from oyster.tracking.matching import MATCHERS, dense_pairs, greedy_match, hungarian_match
+from oyster.tracking.matching import (
+    MATCHERS,
+    dense_pairs,
+    greedy_distance_match,
+    hungarian_match,
+)
 
 __all__ = [
     "GreedyTracker",
@@ -34,7 +39,7 @@ __all__ = [
     "Tracklet",
     "build_tracker",
     "dense_pairs",
-    "greedy_match",
+    "greedy_distance_match",
     "hungarian_match",
     "temporal_consistency",
     "to_log_frame",

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from oyster.errors import ConfigError, DataError
-from oyster.geometry.transforms import invert_rigid, is_rigid, se2_from_se3, wrap_angle
+from oyster.geometry.transforms import invert_rigid, wrap_angle
 from oyster.structures import Boxes
 from oyster.tracking.greedy import OnlineTracker, TrackingResult
 
@@ -80,19 +80,44 @@ def to_log_frame(boxes_per_frame: Sequence[Boxes], poses: np.ndarray,
         raise DataError(
             f"{where}: {len(boxes_per_frame)} frames of boxes but {len(poses)} poses"
         )
-    out = []
-    log_from_world = invert_rigid(poses[0]) if len(poses) else np.eye(4)
-    for t, (boxes, pose) in enumerate(zip(boxes_per_frame, poses, strict=True)):
+    for t, boxes in enumerate(boxes_per_frame):
         if not isinstance(boxes, Boxes):
             raise DataError(f"{where}, frame {t}: expected Boxes, got {type(boxes).__name__}")
-        if not is_rigid(pose):
-            raise DataError(f"{where}, frame {t}: pose is not a rigid world_from_ego matrix")
-        se2 = se2_from_se3(log_from_world @ pose)
-        bev = boxes.bev.astype(np.float64)
-        xy = bev[:, :2] @ se2[:2, :2].T + se2[:2, 2]
-        yaw = wrap_angle(bev[:, 4] + np.arctan2(se2[1, 0], se2[0, 0]))
-        out.append(np.concatenate([xy, bev[:, 2:4], yaw[:, None]], axis=1))
-    return out
+    bad = np.flatnonzero(~_rigid_poses(poses))
+    if len(bad):
+        raise DataError(f"{where}, frame {int(bad[0])}: pose is not a rigid world_from_ego matrix")
+    if len(poses) == 0:
+        return []
+    # all frames at once: log_from_ego_t = inv(world_from_ego_0) @ world_from_ego_t, its SE(2) part
+    rel = np.einsum("ij,tjk->tik", invert_rigid(poses[0]), poses)
+    yaw = np.arctan2(rel[:, 1, 0], rel[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    counts = [len(b) for b in boxes_per_frame]
+    bev = np.concatenate([b.bev for b in boxes_per_frame]).astype(np.float64).reshape(-1, 5)
+    frame = np.repeat(np.arange(len(poses)), counts)
+    cf, sf = c[frame], s[frame]
+    out = np.empty_like(bev)
+    out[:, 0] = bev[:, 0] * cf - bev[:, 1] * sf + rel[frame, 0, 3]
+    out[:, 1] = bev[:, 0] * sf + bev[:, 1] * cf + rel[frame, 1, 3]
+    out[:, 2:4] = bev[:, 2:4]
+    out[:, 4] = wrap_angle(bev[:, 4] + np.arctan2(s, c)[frame])
+    return np.split(out, np.cumsum(counts)[:-1])
+
+
+def _rigid_poses(poses: np.ndarray, atol: float = 1e-4) -> np.ndarray:
+    """``(T,) bool``: :func:`oyster.geometry.transforms.is_rigid` of each ``(4, 4)`` pose, batched.
+
+    The same tests with the same tolerances (finite; ``R Rᵀ`` close to ``I``; ``det R`` within
+    ``atol`` of 1; bottom row close to ``[0, 0, 0, 1]``), one vectorised pass instead of ~100 µs
+    of scalar numpy per frame. A test checks it against ``is_rigid``.
+    """
+    finite = np.isfinite(poses).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], poses, 0.0)
+    rot = safe[:, :3, :3]
+    ortho = np.isclose(np.einsum("tij,tkj->tik", rot, rot), np.eye(3), atol=atol).all(axis=(1, 2))
+    det = np.abs(np.linalg.det(rot) - 1.0) < atol if len(rot) else np.zeros(0, bool)
+    bottom = np.isclose(safe[:, 3], [0.0, 0.0, 0.0, 1.0], atol=atol).all(axis=1)
+    return finite & ortho & det & bottom
 
 
 def track_log(
@@ -118,7 +143,7 @@ def track_log(
     frames = to_log_frame(boxes_per_frame, poses, log_id)
     t_total = len(frames)
     order = np.arange(t_total)
-    if hasattr(trk, "track_many"):  # both directions in lock-step: one NMS call per step
+    if hasattr(trk, "track_many"):  # both directions in lock-step, in one vectorised state
         fwd, bwd_rev = trk.track_many([frames, frames[::-1]], [order, order[::-1]])
     else:
         fwd = trk.track(frames, order)

@@ -1,7 +1,7 @@
 """The paper's online tracker (appendix "Unsupervised Tracking"): one pass per temporal direction.
 
 :meth:`OnlineTracker.track` runs one pass; :meth:`OnlineTracker.track_many` runs several
-independent passes (the two directions of a log) in lock-step, sharing one NMS call per step.
+independent passes (the two directions of a log) in lock-step, in one vectorised state.
 
 State of a tracklet ``j`` (all in one fixed, ego-motion-compensated frame, see
 :func:`oyster.tracking.consistency.track_log`): its last two poses ``(x, y, yaw)`` (``p1`` at t−1,
@@ -29,6 +29,7 @@ are forecasts of an object no longer seen).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -37,7 +38,7 @@ import numpy as np
 
 from oyster.errors import ConfigError
 from oyster.registry import TRACKERS
-from oyster.tracking.matching import Matcher, get_matcher
+from oyster.tracking.matching import SEPARABLE_MATCHERS, Matcher, get_matcher
 
 TWO_PI = 2.0 * math.pi
 
@@ -89,6 +90,23 @@ class TrackingResult:
     consistency: list[np.ndarray]
     track_id: list[np.ndarray]
     tracklets: list[Tracklet]
+
+
+# Columns of the packed tracklet state, one row per live tracklet of any pass. Floats: its box at
+# t-1 (x, y, l, w, yaw, as a detection), its confidence c, and its centre and heading at t-2.
+# Integers: the pass (group), the frame index and the detection of the last step (-1:
+# extrapolated), the id (unique within its pass) and the length n. The first 6 float and all the
+# integer columns are what a step records. (No age: a new tracklet has p0 = p1, so its forecast
+# is p1 without a test on its age.)
+_BOX, _XY, _YAW, _CONF, _XY0, _YAW0 = slice(0, 5), slice(0, 2), 4, 5, slice(6, 8), 8
+_NF = 9
+_GRP, _FRAME, _DET, _ID, _LEN = 0, 1, 2, 3, 4
+_NI = 5
+_NREC_F, _NREC_I = 6, 5
+
+# Candidate searches over at most this many (a, b) pairs use the dense distance matrix (a dozen
+# numpy operations); larger ones the sweep along x (no K x D matrix).
+DENSE_PAIRS = 4096
 
 
 class OnlineTracker:
@@ -159,7 +177,9 @@ class OnlineTracker:
             frames_bev: per frame, ``(D_t, 5)`` float64 detections ``x, y, l, w, yaw`` in one fixed
                 frame (metres, radians); ``D_t`` may be 0.
             frame_ids: the frame index recorded for each position (default ``0..T-1``); a backward
-                pass gives ``T-1..0`` so tracklets are reported in the log's frame indices.
+                pass gives ``T-1..0`` so tracklets are reported in the log's frame indices
+                (monotonic: a tracklet's steps after its last detection in the order given are
+                dropped, and its steps are reported in ascending frame index).
 
         Returns:
             :class:`TrackingResult`, consistency and track ids in the order of ``frames_bev``.
@@ -171,261 +191,410 @@ class OnlineTracker:
                    ) -> list[TrackingResult]:
         """Track several independent sequences (e.g. both directions of a log) in lock-step.
 
-        The result for each sequence is exactly that of :meth:`track` on it alone; running them
-        together only lets one NMS call per step serve all of them (their boxes are set 100 km
-        apart, so they never interact), which matters because a rotated-NMS call has a fixed cost.
+        The result for each sequence is exactly that of :meth:`track` on it alone. Running them
+        together puts the tracklets of all of them in one state, so every step is one set of
+        vectorised numpy operations (forecast, candidate search, update, NMS pre-filter) for all
+        of them, and a tracker step costs a fixed number of numpy calls (~250), not that number
+        per sequence. Candidate pairs, matches and NMS never cross sequences. The built-in greedy
+        matcher is called once for all sequences (its answer on independent problems is their
+        answers one by one); any other matcher once per sequence.
 
         Args:
             sequences: per sequence, its frames as in :meth:`track`.
             frame_ids: per sequence, as in :meth:`track` (None: ``0..T-1`` for all).
         """
         frame_ids = [None] * len(sequences) if frame_ids is None else list(frame_ids)
-        passes = [_Pass(self, seq, ids) for seq, ids in zip(sequences, frame_ids, strict=True)]
-        steps = max((len(seq) for seq in sequences), default=0)
-        for pos in range(steps):
-            active = [p for p in passes if pos < p.t_total]
-            boxes = [p.advance(pos) for p in active]
-            if self.nms_iou is None:
-                for p in active:
-                    p.prune(None)
-                continue
-            kept = _batched_nms([b for b, _ in boxes], [c for _, c in boxes], self.nms_iou)
-            for p, k in zip(active, kept, strict=True):
-                p.prune(k)
-        return [p.result() for p in passes]
+        run = _Lockstep(self, sequences, frame_ids)
+        for pos in range(run.steps):
+            run.step(pos)
+        return run.results()
 
 
-class _Pass:
-    """The state of one tracking pass (one sequence, one direction) of an :class:`OnlineTracker`."""
+class _Lockstep:
+    """The state of an :class:`OnlineTracker` over several sequences (groups) tracked together.
 
-    def __init__(self, tracker: OnlineTracker, frames_bev: Sequence[np.ndarray],
-                 frame_ids: Sequence[int] | None) -> None:
+    Invariant between steps: within a group the rows are in the order a pass over that group alone
+    would have them (older tracklets first, new ones in detection order), so that ties in matching
+    and NMS are broken as in a single pass. Rows of different groups interleave (new rows are
+    appended at the end), which changes nothing: no pair, match or suppression crosses groups.
+    """
+
+    def __init__(self, tracker: OnlineTracker, sequences: Sequence[Sequence[np.ndarray]],
+                 frame_ids: Sequence[Sequence[int] | None]) -> None:
         self.trk = tracker
-        self.frames = frames_bev
-        self.t_total = len(frames_bev)
-        self.frame_ids = (np.arange(self.t_total) if frame_ids is None
-                          else np.asarray(frame_ids, np.int64))
-        # Active tracklet state, one row per tracklet.
-        self.ids = np.zeros(0, np.int64)
-        self.p1 = np.zeros((0, 3))
-        self.p0 = np.zeros((0, 3))
-        self.size = np.zeros((0, 2))
-        self.conf = np.zeros(0)
-        self.length = np.zeros(0, np.int64)
-        self.age = np.zeros(0, np.int64)
-        self.next_id = 0
-        self.out_m: list[np.ndarray] = []
-        self.out_id: list[np.ndarray] = []
-        # Step records, concatenated at the end: (frame, id, det, bev(5), c, n).
-        self.rec: tuple[list, ...] = ([], [], [], [], [], [])
-        self._alive = np.zeros(0, np.int64)
+        self.seqs = list(sequences)
+        self.lengths = [len(seq) for seq in self.seqs]
+        self.steps = max(self.lengths, default=0)
+        self.frame_ids = [np.arange(t) if ids is None else np.asarray(ids, np.int64)
+                          for t, ids in zip(self.lengths, frame_ids, strict=True)]
+        # frame index recorded at each position, per group (-1 past a sequence's end)
+        self.frame_table = np.full((self.steps, len(self.seqs)), -1, np.int64)
+        for g, ids in enumerate(self.frame_ids):
+            self.frame_table[:len(ids), g] = ids
+        self.f = np.zeros((0, _NF))
+        self.i = np.zeros((0, _NI), np.int64)
+        self.next_id = np.zeros(len(self.seqs), np.int64)
+        self.out_m: list[list[np.ndarray]] = [[] for _ in self.seqs]
+        self.out_id: list[list[np.ndarray]] = [[] for _ in self.seqs]
+        self.rec_f: list[np.ndarray] = []
+        self.rec_i: list[np.ndarray] = []
+        self.separable = tracker.matcher in SEPARABLE_MATCHERS
+        # w(n) of the confidence update for every length a tracklet can reach (n <= steps)
+        self.weights = tracker._weight(np.arange(self.steps + 2))
 
-    def advance(self, pos: int) -> tuple[np.ndarray, np.ndarray]:
-        """Forecast, match, update and end weak tracklets for frame ``pos``.
-
-        Returns the boxes ``(A, 5)`` and confidences ``(A,)`` of the surviving tracklets, for NMS.
-        """
+    def step(self, pos: int) -> None:
+        """Forecast, match, update, end weak tracklets and run NMS for position ``pos``."""
         trk = self.trk
-        det = np.asarray(self.frames[pos], dtype=np.float64).reshape(-1, 5)
+        active = [g for g, t in enumerate(self.lengths) if pos < t]
+        if any(t == pos for t in self.lengths):  # a sequence has ended: drop its tracklets
+            live = np.isin(self.i[:, _GRP], active)
+            self.f, self.i = self.f[live], self.i[live]
+        dets = [np.asarray(self.seqs[g][pos], dtype=np.float64).reshape(-1, 5) for g in active]
+        det_start = [0]
+        for d in dets:
+            det_start.append(det_start[-1] + len(d))
+        single = len(active) == 1
+        if single:
+            det, det_grp = dets[0], None
+        else:  # the groups' detections one after the other; group and index within it
+            det = np.concatenate(dets)
+            counts = [len(d) for d in dets]
+            det_grp = np.asarray(active).repeat(counts)
+            det_local = np.concatenate([np.arange(c) for c in counts] + [[-1]])
         n_det = len(det)
-        ids, p1, p0, size = self.ids, self.p1, self.p0, self.size
-        conf, length, age = self.conf, self.length, self.age
-        # 1. forecast
-        two = (age >= 2)[:, None]
-        step = np.concatenate([p1[:, :2] - p0[:, :2], _wrap(p1[:, 2:] - p0[:, 2:])], axis=1)
-        pred = np.where(two, p1 + np.nan_to_num(step), p1)
-        pred[:, 2] = _wrap(pred[:, 2])
+        f, iv = self.f, self.i
+        k = len(f)
+        grp = iv[:, _GRP]
+
+        # 1. forecast: p1 + (p1 - p0), the heading step wrapped; a new tracklet has p0 = p1
+        pred_xy = f[:, _XY] - f[:, _XY0]
+        pred_xy += f[:, _XY]
+        pred_yaw = _wrap(f[:, _YAW] + _wrap(f[:, _YAW] - f[:, _YAW0]))
+
         # 2. match
-        rows, cols, dist = candidate_pairs(pred[:, :2], det[:, :2], trk.max_distance)
-        priority = np.lexsort((ids, -length, -conf)).astype(np.int64)
-        assign = trk.matcher(rows, cols, dist, (len(ids), n_det), priority)
+        rows, cols, dist = candidate_pairs_by_centre_distance(
+            pred_xy, det[:, :2], trk.max_distance, None if single else grp, det_grp)
+        ids, length = iv[:, _ID], iv[:, _LEN]
+        priority = np.lexsort((ids, -length, -f[:, _CONF]))
+        if single or self.separable:
+            assign = trk.matcher(rows, cols, dist, (k, n_det), priority)
+        else:
+            assign = self._match_per_group(rows, cols, dist, priority, active, det_start)
+
+        # 3. update: a matched tracklet takes the detection's box, the others their forecast
         matched = assign >= 0
-        m = np.zeros(n_det, np.float32)
-        tid = np.full(n_det, -1, np.int64)
-        mi = np.flatnonzero(matched)
+        mi = matched.nonzero()[0]
         md = assign[mi]
+        m = np.zeros(n_det, np.float32)
         m[md] = length[mi]
+        tid = np.full(n_det, -1, np.int64)
         tid[md] = ids[mi]
-        # 3. update matched, grow unmatched
-        w = trk._weight(length[mi])
-        conf = conf.copy()
+        conf = f[:, _CONF]
+        w = self.weights[length[mi]]
         conf[mi] = (w * conf[mi] + trk.detection_confidence) / (w + 1.0)
         conf[~matched] *= trk.miss_decay
-        p0 = p1
-        p1 = pred
-        p1[mi] = det[md][:, [0, 1, 4]]
-        size = size.copy()
-        size[mi] = det[md][:, 2:4]
-        age = age + 1
-        length = length + 1 if trk.count_extrapolated else length + matched
-        # new tracklets for unmatched detections
+        f[:, _XY0] = f[:, _XY]
+        f[:, _YAW0] = f[:, _YAW]
+        f[:, _XY] = pred_xy
+        f[:, _YAW] = pred_yaw
+        f[mi, _BOX] = det[md]
+        iv[:, _LEN] += 1 if trk.count_extrapolated else matched
+
+        # new tracklets for the unmatched detections
         free = np.ones(n_det, bool)
         free[md] = False
-        fi = np.flatnonzero(free)
-        new_ids = np.arange(self.next_id, self.next_id + len(fi), dtype=np.int64)
-        self.next_id += len(fi)
+        fi = free.nonzero()[0]
+        if single:
+            g_new = active[0]
+            new_ids = np.arange(self.next_id[g_new], self.next_id[g_new] + len(fi))
+            self.next_id[g_new] += len(fi)
+        else:
+            g_new = det_grp[fi]  # sorted: detections are grouped
+            rank = np.arange(len(fi)) - g_new.searchsorted(g_new)
+            new_ids = self.next_id[g_new] + rank
+            self.next_id += np.bincount(g_new, minlength=len(self.next_id))
         tid[fi] = new_ids
-        self.ids = np.concatenate([ids, new_ids])
-        self.p1 = np.concatenate([p1, det[fi][:, [0, 1, 4]]])
-        self.p0 = np.concatenate([p0, np.full((len(fi), 3), np.nan)])
-        self.size = np.concatenate([size, det[fi][:, 2:4]])
-        self.conf = np.concatenate([conf, np.full(len(fi), trk.new_confidence)])
-        self.length = np.concatenate([length, np.ones(len(fi), np.int64)])
-        self.age = np.concatenate([age, np.ones(len(fi), np.int64)])
-        self.out_m.append(m)
-        self.out_id.append(tid)
+        fn = np.empty((len(fi), _NF))
+        fn[:, _BOX] = det[fi]
+        fn[:, _CONF] = trk.new_confidence
+        fn[:, _XY0] = fn[:, _XY]
+        fn[:, _YAW0] = fn[:, _YAW]
+        inew = np.empty((len(fi), _NI), np.int64)
+        inew[:, _GRP] = g_new
+        inew[:, _ID] = new_ids
+        inew[:, _LEN] = 1
+        f = np.concatenate((f, fn))
+        iv = np.concatenate((iv, inew))
+        det_row = np.concatenate((assign, fi))  # detection of each row, -1 if extrapolated
+        for j, g in enumerate(active):
+            self.out_m[g].append(m[det_start[j]:det_start[j + 1]])
+            self.out_id[g].append(tid[det_start[j]:det_start[j + 1]])
+
         # record this step of every tracklet (trailing extrapolations are trimmed at the end)
-        bev = np.concatenate([self.p1[:, :2], self.size, self.p1[:, 2:]], axis=1)
-        for store, value in zip(self.rec, (
-            np.full(len(self.ids), self.frame_ids[pos], np.int64), self.ids,
-            np.concatenate([assign, fi]), bev, self.conf, self.length,
-        ), strict=True):
-            store.append(value)
-        # 4. end weak tracklets; NMS over the rest follows (prune)
-        self._alive = np.flatnonzero(self.conf >= trk.min_confidence)
-        return bev[self._alive], self.conf[self._alive]
+        if single:
+            iv[:, _FRAME] = self.frame_table[pos, active[0]]
+            iv[:, _DET] = det_row
+        else:  # frame index and detection index within the row's own group (-1 stays -1)
+            iv[:, _FRAME] = self.frame_table[pos][iv[:, _GRP]]
+            iv[:, _DET] = det_local[det_row]
+        # (views: f and iv are this step's own arrays, never written after this point)
+        self.rec_f.append(f[:, :_NREC_F])
+        self.rec_i.append(iv)
 
-    def prune(self, survivors: np.ndarray | None) -> None:
-        """Keep the tracklets that survived NMS (indices into the last :meth:`advance` boxes)."""
-        keep = self._alive if survivors is None else self._alive[survivors]
-        self.ids, self.p1, self.p0, self.size = (
-            self.ids[keep], self.p1[keep], self.p0[keep], self.size[keep])
-        self.conf, self.length, self.age = self.conf[keep], self.length[keep], self.age[keep]
+        # 4. end weak tracklets, then NMS over the rest
+        keep = (f[:, _CONF] >= trk.min_confidence).nonzero()[0]
+        if trk.nms_iou is not None and len(keep) > 1:
+            g_keep = None if single else iv[keep, _GRP]
+            kept = _nms_keep(f[keep, _BOX], f[keep, _CONF], trk.nms_iou, g_keep)
+            if kept is not None:
+                keep = keep[kept]
+        self.f, self.i = f[keep], iv[keep]
 
-    def result(self) -> TrackingResult:
-        fwd = self.t_total < 2 or self.frame_ids[-1] >= self.frame_ids[0]
-        return TrackingResult(self.out_m, self.out_id, _collect(*self.rec, fwd))
+    def _match_per_group(self, rows: np.ndarray, cols: np.ndarray, dist: np.ndarray,
+                         priority: np.ndarray, active: list[int], det_start: list[int]
+                         ) -> np.ndarray:
+        """The matcher called once per group, on that group's tracklets and detections."""
+        grp = self.i[:, _GRP]
+        assign = np.full(len(grp), -1, np.int64)
+        for j, g in enumerate(active):
+            mine = np.flatnonzero(grp == g)  # this group's rows, in their order
+            local_row = np.full(len(grp), -1, np.int64)
+            local_row[mine] = np.arange(len(mine))
+            sel = grp[rows] == g
+            d0 = det_start[j]
+            pr = local_row[priority]
+            local = self.trk.matcher(local_row[rows[sel]], cols[sel] - d0, dist[sel],
+                                     (len(mine), det_start[j + 1] - d0), pr[pr >= 0])
+            assign[mine] = np.where(local >= 0, local + d0, -1)
+        return assign
+
+    def results(self) -> list[TrackingResult]:
+        """One :class:`TrackingResult` per sequence."""
+        if self.rec_f:
+            rec_f, rec_i = np.concatenate(self.rec_f), np.concatenate(self.rec_i)
+            step = np.arange(len(self.rec_i)).repeat([len(r) for r in self.rec_i])
+        else:
+            rec_f, rec_i = np.zeros((0, _NREC_F)), np.zeros((0, _NREC_I), np.int64)
+            step = np.zeros(0, np.int64)
+        # A tracklet keeps its steps up to its last detection in the order of processing (its
+        # last in time forward, its first backward); the trailing extrapolations, most records
+        # (a false positive's tracklet lives ~20 steps after its one detection), go first.
+        grp, tid = rec_i[:, _GRP], rec_i[:, _ID]
+        hit = rec_i[:, _DET] >= 0
+        last = np.full((len(self.seqs), int(self.next_id.max(initial=0))), -1, np.int64)
+        np.maximum.at(last, (grp[hit], tid[hit]), step[hit])
+        keep = step <= last[grp, tid]
+        rec_f, rec_i = rec_f[keep], rec_i[keep]
+        # by group, then id, then ascending frame index (also for a backward pass)
+        order = np.lexsort((rec_i[:, _FRAME], rec_i[:, _ID], rec_i[:, _GRP]))
+        rec_f, rec_i = rec_f[order], rec_i[order]
+        bounds = np.searchsorted(rec_i[:, _GRP], np.arange(len(self.seqs) + 1))
+        return [
+            TrackingResult(self.out_m[g], self.out_id[g],
+                           _collect(rec_f[bounds[g]:bounds[g + 1]], rec_i[bounds[g]:bounds[g + 1]]))
+            for g in range(len(self.seqs))
+        ]
 
 
-def candidate_pairs(a: np.ndarray, b: np.ndarray, radius: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def candidate_pairs_by_centre_distance(
+    a: np.ndarray, b: np.ndarray, radius: float,
+    groups_a: np.ndarray | None = None, groups_b: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs of points of ``a`` ``(K, 2)`` and ``b`` ``(D, 2)`` within ``radius`` (metres).
 
-    Returns ``(rows, cols, dist)``: ``(P,) int64`` indices into ``a`` and ``b`` and ``(P,) float64``
-    distances, sorted by row. A sweep along x: ``b`` sorted by x, each point of ``a`` gets the
-    window ``|Δx| <= radius`` by binary search, and only the pairs in those windows have their
-    distance computed (O(K log D + pairs in the band), no K×D matrix).
+    ``dist = sqrt(dx² + dy²) <= radius``, computed the same way on both paths: a dense ``(K, D)``
+    distance matrix for at most :data:`DENSE_PAIRS` pairs, else a sweep along x (``b`` sorted by
+    x, each point of ``a`` gets the window ``|Δx| <= radius`` by binary search, and only the pairs
+    in those windows have their distance computed: O(K log D + pairs in the band)).
+
+    Args:
+        a, b: ``(K, 2)`` and ``(D, 2)`` float64 x, y.
+        radius: the gate, metres.
+        groups_a, groups_b: optional ``(K,)`` and ``(D,)`` int labels; only pairs with equal labels
+            are returned (independent problems searched at once).
+
+    Returns:
+        ``(rows, cols, dist)``: ``(P,) int64`` indices into ``a`` and ``b`` and ``(P,) float64``
+        distances, sorted by row.
     """
     k, d = len(a), len(b)
     if k == 0 or d == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    order = np.argsort(b[:, 0], kind="stable")
-    bx = b[order, 0]
-    lo = np.searchsorted(bx, a[:, 0] - radius, side="left")
-    hi = np.searchsorted(bx, a[:, 0] + radius, side="right")
-    counts = hi - lo
-    total = int(counts.sum())
-    rows = np.repeat(np.arange(k, dtype=np.int64), counts)
-    # position inside each row's window: 0, 1, ... counts[r] - 1
-    within = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(counts) - counts, counts)
-    cols = order[np.repeat(lo, counts) + within]
-    dx = a[rows, 0] - b[cols, 0]
-    dy = a[rows, 1] - b[cols, 1]
-    dist = np.sqrt(dx * dx + dy * dy)
-    keep = dist <= radius
-    return rows[keep], cols[keep].astype(np.int64), dist[keep]
+    if k * d <= DENSE_PAIRS:
+        dxy = a[:, None, :] - b[None, :, :]
+        dist = np.sqrt((dxy * dxy).sum(axis=2))
+        near = dist <= radius
+        if groups_a is not None:
+            near &= groups_a[:, None] == groups_b[None, :]
+        rows, cols = np.nonzero(near)
+        return rows, cols, dist[rows, cols]
+    return _sweep_pairs(a, b, radius, groups_a, groups_b)
 
 
-def overlap_candidates(bev: np.ndarray, iou: float) -> np.ndarray:
-    """``(P, 2)`` int64 pairs of boxes whose BEV IoU *may* exceed ``iou``; all others cannot.
+def _sweep_pairs(a: np.ndarray, b: np.ndarray, radius: float,
+                 groups_a: np.ndarray | None, groups_b: np.ndarray | None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`candidate_pairs_by_centre_distance` by a sweep along x.
+
+    With groups, the sweep key is x shifted by group × :func:`_group_shift`, so one sweep serves
+    every group and a window never reaches into another one. The window is slightly widened
+    against rounding in the shifted key, so it holds every pair of one group within ``radius``;
+    the exact distance test then decides.
+    """
+    k = len(a)
+    if groups_a is None:
+        key_a, key_b, win = a[:, 0], b[:, 0], radius
+    else:
+        shift = _group_shift(a[:, 0], b[:, 0], radius)
+        key_a, key_b = a[:, 0] + shift * groups_a, b[:, 0] + shift * groups_b
+        win = radius * (1.0 + 1e-9) + 1e-9
+    order = key_b.argsort(kind="stable")
+    kb = key_b[order]
+    lo = kb.searchsorted(key_a - win, side="left")
+    counts = kb.searchsorted(key_a + win, side="right") - lo
+    end = counts.cumsum()
+    rows = np.arange(k, dtype=np.int64).repeat(counts)
+    # sorted positions lo[r], lo[r] + 1, ... of each row's window, for all rows at once
+    cols = order[np.arange(int(end[-1]), dtype=np.int64) + (lo - end + counts).repeat(counts)]
+    d = a[rows] - b[cols]
+    dist = np.sqrt((d * d).sum(axis=1))
+    keep = dist <= radius  # windows never cross groups (see _group_shift)
+    return rows[keep], cols[keep], dist[keep]
+
+
+def _group_shift(xa: np.ndarray, xb: np.ndarray, radius: float) -> float:
+    """Shift of the sweep key per group, metres: beyond 2 max |x| + 4 radius, so that a window of
+    one group (``|Δkey| <= radius``, widened a little) never holds a point of another."""
+    return 2.0 * max(float(np.abs(xa).max()), float(np.abs(xb).max())) + 4.0 * radius + 1.0
+
+
+def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = None
+                       ) -> np.ndarray:
+    """``(P, 2)`` int64 pairs ``i < j`` of boxes whose BEV IoU *may* exceed ``iou``; all others
+    cannot.
 
     A cheap, exact upper bound on the intersection area: box ``j`` lies inside its axis-aligned
     bounding rectangle in box ``i``'s frame, so ``area(i ∩ j) <= area(i ∩ that rectangle)``, an
     axis-aligned overlap; the bound is taken in both frames and the smaller used. Since IoU =
     I / (A_i + A_j − I) grows with I, a pair whose bounded IoU is <= ``iou`` can be left out of NMS.
     The bound is exact for boxes with the same heading (the common case: one lane, one tracklet).
+
+    Args:
+        bev: ``(N, 5)`` float64 boxes.
+        iou: the NMS threshold.
+        groups: optional ``(N,)`` int labels; only pairs within a group are returned.
     """
-    radius = 0.5 * np.hypot(bev[:, 2], bev[:, 3])
-    i, j, d = candidate_pairs(bev[:, :2], bev[:, :2], 2.0 * float(radius.max()))
-    keep = (i < j) & (d < radius[i] + radius[j])
-    i, j = i[keep], j[keep]
+    n = len(bev)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    # boxes farther apart than the sum of their half-diagonals cannot intersect
+    i, j = _pairs_within(bev[:, :2], 0.5 * np.hypot(bev[:, 2], bev[:, 3]), groups)
     if len(i) == 0:
         return np.zeros((0, 2), np.int64)
-    a, b = bev[i], bev[j]
-
-    def bound(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-        # q's centre and axis-aligned half extents in p's frame, overlap with p's rectangle
-        c, s = np.cos(p[:, 4]), np.sin(p[:, 4])
-        dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
-        u, v = c * dx + s * dy, c * dy - s * dx
-        phi = q[:, 4] - p[:, 4]
-        cp, sp = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-        eu = 0.5 * (cp * q[:, 2] + sp * q[:, 3])
-        ev = 0.5 * (sp * q[:, 2] + cp * q[:, 3])
-        ou = np.minimum(0.5 * p[:, 2], u + eu) - np.maximum(-0.5 * p[:, 2], u - eu)
-        ov = np.minimum(0.5 * p[:, 3], v + ev) - np.maximum(-0.5 * p[:, 3], v - ev)
-        return np.clip(ou, 0, None) * np.clip(ov, 0, None)
-
-    inter = np.minimum(bound(a, b), bound(b, a))
-    union = a[:, 2] * a[:, 3] + b[:, 2] * b[:, 3] - inter
+    # p, q: both orders of every pair at once, so the bound below runs once for both frames
+    m = len(i)
+    p, q = bev[np.concatenate((i, j))], bev[np.concatenate((j, i))]
+    # q's centre and axis-aligned half extents in p's frame, overlap with p's rectangle
+    c, s = np.cos(p[:, 4]), np.sin(p[:, 4])
+    dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+    u, v = c * dx + s * dy, c * dy - s * dx
+    phi = q[:, 4] - p[:, 4]
+    cp, sp = np.abs(np.cos(phi)), np.abs(np.sin(phi))
+    eu = 0.5 * (cp * q[:, 2] + sp * q[:, 3])
+    ev = 0.5 * (sp * q[:, 2] + cp * q[:, 3])
+    hl, hw = 0.5 * p[:, 2], 0.5 * p[:, 3]
+    ou = np.minimum(hl, u + eu) - np.maximum(-hl, u - eu)
+    ov = np.minimum(hw, v + ev) - np.maximum(-hw, v - ev)
+    bound = np.maximum(ou, 0.0) * np.maximum(ov, 0.0)
+    inter = np.minimum(bound[:m], bound[m:])
+    union = p[:m, 2] * p[:m, 3] + q[:m, 2] * q[:m, 3] - inter
     # a small relative margin so float rounding in the bound never drops a pair at the threshold
     maybe = inter > iou * union * (1.0 - 1e-9) - 1e-12
     return np.stack([i[maybe], j[maybe]], axis=1)
 
 
-def _batched_nms(boxes: Sequence[np.ndarray], scores: Sequence[np.ndarray], iou: float
-                 ) -> list[np.ndarray]:
-    """Per group, the indices of its boxes kept by rotated NMS at ``iou`` (groups independent).
+@functools.lru_cache(maxsize=128)
+def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    i, j = np.triu_indices(n, 1)
+    i, j = i.astype(np.int64), j.astype(np.int64)
+    i.flags.writeable = j.flags.writeable = False  # shared between calls
+    return i, j
 
-    Only boxes in a pair whose IoU may exceed ``iou`` (:func:`overlap_candidates`) can be
-    suppressed or suppress, so :func:`oyster.geometry.rotated_nms` runs on those alone and every
-    other box is kept: the same result as NMS over all of them. The candidates of all groups go to
-    one call, each group centred on its own mean and shifted 100 km from the previous one, so no two
-    groups interact (and ties keep their order: lower index first within a group).
+
+def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``i < j`` of points ``(N, 2)`` closer than ``reach[i] + reach[j]`` (and in one group).
+
+    All pairs for a few points, else a sweep along x (window ``2 max(reach)``) that looks only
+    forward in x order (each pair once). A conservative filter: pairs at the limit are kept
+    whatever the rounding (squared distances, a relative 1e-12).
     """
-    keeps = [np.ones(len(b), bool) for b in boxes]
-    cands, subs, subs_scores = [], [], []
-    for g, (b, c) in enumerate(zip(boxes, scores, strict=True)):
-        pairs = overlap_candidates(b, iou) if len(b) > 1 else np.zeros((0, 2), np.int64)
-        cand = np.unique(pairs)
-        cands.append(cand)
-        if len(cand):
-            sub = b[cand].copy()
-            sub[:, :2] -= sub[:, :2].mean(axis=0)
-            sub[:, 0] += 1.0e5 * g
-            subs.append(sub)
-            subs_scores.append(c[cand])
-    if subs:
-        from oyster.geometry import rotated_nms
+    n = len(xy)
+    dense = n * (n - 1) // 2 <= DENSE_PAIRS // 2
+    if dense:
+        i, j = _upper_pairs(n)
+    else:
+        radius = 2.0 * float(reach.max())
+        if groups is None:
+            key, win = xy[:, 0], radius
+        else:  # one sweep for every group, as in _sweep_pairs
+            key = xy[:, 0] + _group_shift(xy[:, 0], xy[:, 0], radius) * groups
+            win = radius * (1.0 + 1e-9) + 1e-9
+        order = key.argsort(kind="stable")
+        ks = key[order]
+        start = np.arange(1, n + 1)
+        counts = ks.searchsorted(ks + win, side="right") - start
+        end = counts.cumsum()
+        # window of sorted position r: r + 1, ..., r + counts[r]
+        a = order[np.arange(n, dtype=np.int64).repeat(counts)]
+        b = order[np.arange(int(end[-1]), dtype=np.int64) + (start - end + counts).repeat(counts)]
+        i, j = np.minimum(a, b), np.maximum(a, b)
+    d = xy[i] - xy[j]
+    limit = reach[i] + reach[j]
+    keep = (d * d).sum(axis=1) < limit * limit * (1.0 + 1e-12)
+    if groups is not None and dense:  # (sweep windows never cross groups)
+        keep &= groups[i] == groups[j]
+    return i[keep], j[keep]
 
-        kept = np.asarray(rotated_nms(np.concatenate(subs), np.concatenate(subs_scores), iou),
-                          dtype=np.int64)
-        flag = np.zeros(sum(len(c) for c in cands), bool)
-        flag[kept] = True
-        start = 0
-        for cand, keep in zip(cands, keeps, strict=True):
-            keep[cand] = flag[start:start + len(cand)]
-            start += len(cand)
-    return [np.flatnonzero(k) for k in keeps]
+
+def _nms_keep(bev: np.ndarray, scores: np.ndarray, iou: float, groups: np.ndarray | None
+              ) -> np.ndarray | None:
+    """Indices of the boxes kept by rotated NMS at ``iou``, run within each group independently.
+
+    Only boxes in a pair whose IoU may exceed ``iou`` (:func:`overlap_candidates`, pairs within a
+    group) can be suppressed or suppress: their exact IoU comes from one
+    :func:`oyster.geometry.bev_iou_paired` call and :func:`oyster.geometry.nms.nms_over_pairs`
+    walks the score order, which gives what :func:`oyster.geometry.rotated_nms` would give on all
+    of them (groups never interact: they share no pair). ``groups``: ``(N,)`` group of each box
+    (None: one group). Returns None when every box is kept (no candidate pair).
+    """
+    pairs = overlap_candidates(bev, iou, groups)
+    if len(pairs) == 0:
+        return None
+    from oyster.geometry import bev_iou_paired
+    from oyster.geometry.nms import nms_over_pairs
+
+    pair_iou = bev_iou_paired(bev[pairs[:, 0]], bev[pairs[:, 1]])
+    return nms_over_pairs(scores, pairs, pair_iou, iou).nonzero()[0]
 
 
-def _collect(rec_frame, rec_id, rec_det, rec_bev, rec_c, rec_n, forward: bool) -> list[Tracklet]:
-    """Group the step records by tracklet; drop each one's steps after its last detection (in the
-    pass's direction of time)."""
-    if not rec_frame or sum(len(a) for a in rec_frame) == 0:
+def _collect(rec_f: np.ndarray, rec_i: np.ndarray) -> list[Tracklet]:
+    """Cut one pass's kept step records, sorted by id and then frame, into tracklets."""
+    if len(rec_i) == 0:
         return []
-    frame = np.concatenate(rec_frame)
-    tid = np.concatenate(rec_id)
-    det = np.concatenate(rec_det)
-    bev = np.concatenate(rec_bev)
-    conf = np.concatenate(rec_c)
-    n = np.concatenate(rec_n)
-    order = np.lexsort((frame, tid))  # by id, then ascending frame index (also for a backward pass)
-    frame, tid, det, bev = frame[order], tid[order], det[order], bev[order]
-    conf, n = conf[order], n[order]
-    starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]])
-    ends = np.r_[starts[1:], len(tid)]
-    is_det = det >= 0
-    out = []
-    for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
-        hits = np.flatnonzero(is_det[s:e])
-        if forward:  # trailing = after the last detection in time
-            s2, e2 = s, s + int(hits[-1]) + 1
-        else:  # a backward pass ends at its earliest frame: trim extrapolations before the first
-            s2, e2 = s + int(hits[0]), e
-        out.append(Tracklet(int(tid[s]), frame[s2:e2], det[s2:e2], bev[s2:e2], conf[s2:e2],
-                            n[s2:e2]))
-    return out
+    tid = rec_i[:, _ID]
+    # contiguous columns, sliced by every tracklet
+    frame, det, n = rec_i[:, _FRAME].copy(), rec_i[:, _DET].copy(), rec_i[:, _LEN].copy()
+    bev, conf = np.ascontiguousarray(rec_f[:, :5]), rec_f[:, _CONF].copy()
+    new = np.empty(len(tid), bool)
+    new[0] = True
+    np.not_equal(tid[1:], tid[:-1], out=new[1:])
+    starts = new.nonzero()[0]
+    ends = np.append(starts[1:], len(tid))
+    return [
+        Tracklet(t, frame[s:e], det[s:e], bev[s:e], conf[s:e], n[s:e])
+        for t, s, e in zip(tid[starts].tolist(), starts.tolist(), ends.tolist(), strict=True)
+    ]
 
 
 @TRACKERS.register("greedy")

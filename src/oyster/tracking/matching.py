@@ -1,8 +1,9 @@
 """Assignment of detections to tracklet forecasts: greedy (the paper's) and Hungarian (scipy).
 
 The tracker finds the candidate pairs of one frame, (tracklet, detection) whose centroid distance is
-within the gate (5.0 m), with a k-d tree, so a frame costs O(pairs) rather than O(K·D). A matcher is
-a function ``(rows, cols, dist, shape, priority) -> (K,) int64``:
+within the gate (5.0 m), with :func:`oyster.tracking.greedy.candidate_pairs_by_centre_distance` (a
+dense distance matrix for a few boxes, a sweep along x for many, so a large frame costs O(pairs)
+rather than O(K·D)). A matcher is a function ``(rows, cols, dist, shape, priority) -> (K,) int64``:
 
 * ``rows``, ``cols``: ``(P,) int64`` tracklet and detection index of each candidate pair;
 * ``dist``: ``(P,) float64`` their centroid distance, metres (every pair is within the gate);
@@ -14,6 +15,10 @@ and returns per tracklet the index of its detection or ``-1``. A detection goes 
 tracklet; only candidate pairs can be matched. Register another strategy by adding it to
 :data:`MATCHERS`, or pass the callable to the tracker. :func:`dense_pairs` turns a ``(K, D)``
 distance matrix into this form.
+
+(``greedy_distance_match`` is the tracker's matcher, by centroid distance, tracklets choosing in
+priority order; ``oyster.metrics.matching.greedy_match`` is the evaluation's, by IoU or ΔDTC,
+detections choosing in score order.)
 """
 
 from __future__ import annotations
@@ -33,8 +38,8 @@ def dense_pairs(dist: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.n
     return rows.astype(np.int64), cols.astype(np.int64), np.asarray(dist)[rows, cols]
 
 
-def greedy_match(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, shape: tuple[int, int],
-                 priority: np.ndarray) -> np.ndarray:
+def greedy_distance_match(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray,
+                          shape: tuple[int, int], priority: np.ndarray) -> np.ndarray:
     """Sequential greedy assignment: each tracklet, in ``priority`` order, takes its nearest
     still-free candidate detection (ties: the lower detection index), or none.
 
@@ -59,7 +64,9 @@ def greedy_match(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, shape: tu
     if len(fr):
         order = np.lexsort((fc, fd, fr))
         fr, fc = fr[order], fc[order]
-        first = np.r_[True, fr[1:] != fr[:-1]]
+        first = np.empty(len(fr), bool)
+        first[0] = True
+        np.not_equal(fr[1:], fr[:-1], out=first[1:])
         out[fr[first]] = fc[first]
     if contested.any():
         rank = np.empty(k, dtype=np.int64)
@@ -106,7 +113,13 @@ def hungarian_match(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray, shape:
     return out
 
 
-MATCHERS: dict[str, Matcher] = {"greedy": greedy_match, "hungarian": hungarian_match}
+MATCHERS: dict[str, Matcher] = {"greedy": greedy_distance_match, "hungarian": hungarian_match}
+
+# Matchers whose answer on several independent problems at once (no candidate pair between them)
+# is their answers one by one: the tracker may then match all its passes in one call.
+# greedy_distance_match is: tracklets interact only through a shared candidate detection. The
+# Hungarian solver is called per pass (equal-cost optima could be chosen differently).
+SEPARABLE_MATCHERS: frozenset[Matcher] = frozenset({greedy_distance_match})
 
 
 def get_matcher(matcher: str | Matcher) -> Matcher:
