@@ -75,9 +75,10 @@ def test_fit_without_labels_is_a_clear_error(tmp_path: Path, capsys) -> None:
     assert "data.labels is required" in capsys.readouterr().err
 
 
-def test_predict_takes_the_architecture_from_the_checkpoint(labels: Path, tmp_path: Path) -> None:
-    # LightningCLI reads the checkpoint's hyper-parameters (weights_only=True) and they replace the
-    # configured model: a config with another network still predicts with the trained one.
+def test_predict_refuses_a_config_of_another_architecture(labels: Path, tmp_path: Path,
+                                                          capsys) -> None:
+    # The checkpoint's network and grid must be the configured ones (issue 15, item 17): another
+    # network would be replaced by the trained one without a word; the error names the key.
     run = tmp_path / "run"
     common = ["--config", str(SMOKE), "--trainer.default_root_dir", str(run),
               "--trainer.max_epochs", "1", "--trainer.limit_val_batches", "0"]
@@ -85,7 +86,11 @@ def test_predict_takes_the_architecture_from_the_checkpoint(labels: Path, tmp_pa
     (ckpt,) = run.rglob("*.ckpt")
     out = tmp_path / "pred"
     assert main(["predict", *common, "--ckpt_path", str(ckpt), "--prediction.output_dir", str(out),
-                 "--model.init_args.network.init_args.fpn_channels", "24"]) == 0
+                 "--model.init_args.network.init_args.fpn_channels", "24"]) == 1
+    assert "fpn_channels: checkpoint 32, configured 24" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["predict", *common, "--ckpt_path", str(ckpt), "--prediction.output_dir",
+                 str(out)]) == 0
     assert LabelStore(out).logs() == ["synth-000"]
 
 

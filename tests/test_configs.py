@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from oyster.errors import ConfigError
 from oyster.lightning_cli import cli
 from oyster.models.network import Detector
 
@@ -62,5 +63,5 @@ def test_unknown_keys_are_errors(tmp_path: Path) -> None:
     cfg["model"]["init_args"]["learning_rate"] = 0.1  # a typo of lr
     bad = tmp_path / "typo.yaml"
     bad.write_text(yaml.safe_dump(cfg))
-    with pytest.raises(SystemExit):
+    with pytest.raises(ConfigError, match="learning_rate"):
         cli(["--config", str(bad)], run=False)

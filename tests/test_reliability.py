@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -554,3 +555,289 @@ def test_item19_metric_update_with_a_single_frame_is_named():
         m.update([pred], Boxes.from_bev([_box(10)]))
     m.update([pred], [target])
     assert float(m.compute()["ap@iou0.5"]) == 1.0
+
+
+# ----------------------------------------------------------------------------------- item 11
+
+
+def test_item11_mistyped_component_parameters_are_named(tmp_path, capsys, monkeypatch):
+    from oyster.errors import ConfigError
+    from oyster.registry import LABELERS, check_arguments
+
+    cfg = synthetic_config(tmp_path / "c.yaml", num_logs=1, frames=2)
+    import oyster.selftrain.steps as steps
+
+    clustered = []
+    monkeypatch.setattr(steps, "label_log", lambda *a, **k: clustered.append(a) or [])
+    out = tmp_path / "L"
+    assert main(["label", "--config", cfg, "--out", str(out), "--params", '{"eps": "big"}']) == 1
+    err = one_line_error(capsys, "label")
+    assert "'eps' must be float" in err and "'big'" in err
+    assert clustered == [] and not out.exists()
+    sim = ["simulate", "--out", str(tmp_path / "D"), "--logs", "1", "--frames", "1"]
+    assert main([*sim, "--options", '{"vehicle_densty": 3}']) == 1
+    assert "Did you mean 'vehicle_density'?" in one_line_error(capsys, "simulate")
+    assert main([*sim, "--options", '{"vehicle_density": "many"}']) == 1
+    assert "'vehicle_density' must be float" in one_line_error(capsys, "simulate")
+    assert not (tmp_path / "D").exists()
+
+    # The check itself: ints are floats, bools are not ints, Optional / Literal / lists.
+    def f(a: float = 1.0, b: int = 1, c: float | None = None, d: Literal["x", "y"] = "x",
+          e: list[int] | None = None, g: bool = False, h: object = None) -> None:
+        """A factory."""
+
+    check_arguments(f, {"a": 2, "b": 3, "c": None, "d": "y", "e": [1, 2], "g": True,
+                        "h": "anything"}, "f")
+    for bad, expected in [({"b": True}, "'b' must be int"), ({"d": "z"}, "'d' must be Literal"),
+                          ({"e": [1, "2"]}, "'e' must be list[int] | None"),
+                          ({"g": "yes"}, "'g' must be bool")]:
+        with pytest.raises(ConfigError, match=expected):
+            check_arguments(f, bad, "f")
+    with pytest.raises(ConfigError, match="labeler 'dbscan': parameter 'min_samples' must be int"):
+        LABELERS.build("dbscan", min_samples=2.5)
+
+
+# ------------------------------------------------------------------------- items 10, 16, 19
+
+SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+
+
+def _selftrain(run_dir: Path, *extra: str) -> list[str]:
+    return ["selftrain", "--config", str(SMOKE), "--rounds", "0", "--run_dir", str(run_dir),
+            "--selftrain.bev_pictures", "0", *extra]
+
+
+def test_item10_truncated_partial_checkpoint_is_removed_and_the_fit_redone(tmp_path, capsys):
+    from oyster.config import load_config
+    from oyster.selftrain.loop import SelfTrainingLoop
+
+    run = tmp_path / "run"
+
+    class Killed(Exception):
+        pass
+
+    def stop(label: str) -> None:
+        if label == "round_0/fit/epoch_0":
+            raise Killed  # killed once the first epoch's checkpoint is durable
+
+    loop = SelfTrainingLoop(load_config(SMOKE), run, settings={"rounds": 0, "bev_pictures": 0},
+                            hook=stop)
+    with pytest.raises(Killed):
+        loop.run()
+    partial = run / "round_0" / ".partial" / "last_epoch.ckpt"
+    data = partial.read_bytes()
+    partial.write_bytes(data[: len(data) // 3])  # a disk fault
+    capsys.readouterr()
+    assert main(_selftrain(run)) == 0
+    err = capsys.readouterr().err
+    assert str(partial) in err and "does not load" in err and "from its start" in err
+    assert (run / "round_0" / "checkpoints" / "last.ckpt").is_file()
+    assert not partial.parent.exists()
+    state = json.loads((run / "state.json").read_text())
+    assert "round_0/fit" in state["completed"] and "round_1/eval" in state["completed"]
+
+
+def test_item16_deleted_step_output_is_noticed_and_the_step_redone(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(_selftrain(run)) == 0
+    labels = run / "round_1" / "labels"
+    before = (labels / "synth-000.parquet").read_bytes()
+    (labels / "synth-000.parquet").unlink()
+    (run / "round_0" / "metrics.json").unlink()
+    capsys.readouterr()
+    assert main(_selftrain(run)) == 0
+    out = capsys.readouterr()
+    assert "round_0/predict is recorded complete but its output" in out.err
+    assert str(labels / "synth-000.parquet") in out.err and "redoing" in out.err
+    assert "round_0/eval is recorded complete" in out.err
+    assert "oyster selftrain: round_0/fit" not in out.out  # the others are still skipped
+    assert (labels / "synth-000.parquet").read_bytes() == before  # the same, redone
+    assert (run / "round_0" / "metrics.json").is_file()
+    capsys.readouterr()
+    assert main(_selftrain(run)) == 0
+    assert "redoing" not in capsys.readouterr().err  # complete: nothing to redo
+
+
+def test_item19_empty_validation_split_is_warned_at_the_start(tmp_path, capsys):
+    from oyster.config import load_config
+    from oyster.selftrain.loop import SelfTrainingLoop
+
+    cfg = load_config(SMOKE)
+    cfg["data"]["init_args"]["splits"]["val"] = []
+    seen = []
+
+    def stop(label: str) -> None:
+        seen.append(capsys.readouterr().err)
+        raise KeyboardInterrupt  # after the seed step: the warning came before it
+
+    loop = SelfTrainingLoop(cfg, tmp_path / "run", settings={"rounds": 0}, hook=stop)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run()
+    assert "warning: the validation split 'val' has no logs" in seen[0]
+    assert "no detector metric" in seen[0]
+    del cfg["data"]["init_args"]["splits"]["val"]
+    cfg["data"]["init_args"]["val_split"] = None
+    loop = SelfTrainingLoop(cfg, tmp_path / "run2", settings={"rounds": 0}, hook=stop)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run()
+    assert "no data.init_args.val_split is set" in seen[1]
+
+
+# --------------------------------------------------------------------------- items 9 and 17
+
+
+@pytest.fixture(scope="module")
+def smoke_checkpoint(tmp_path_factory) -> tuple[Path, list[str]]:
+    """A one-epoch smoke detector trained on the ground truth; returns it and the options of
+    the config it was trained with."""
+    from oyster.data.sources.base import build_source
+
+    root = tmp_path_factory.mktemp("ckpt")
+    spec = yaml.safe_load(SMOKE.read_text())["data"]["init_args"]["source"]
+    source = build_source(spec)
+    store = LabelStore(root / "labels")
+    for log in source.log_ids():
+        frames = list(source.frames(log))
+        store.write(log, [f.gt for f in frames], [f.timestamp_ns for f in frames], round=0)
+    common = ["--config", str(SMOKE), "--trainer.default_root_dir", str(root / "run"),
+              "--trainer.max_epochs", "1", "--trainer.limit_val_batches", "0",
+              "--trainer.logger", "false"]
+    assert main(["fit", *common, "--data.init_args.labels", str(store.root)]) == 0
+    (ckpt,) = (root / "run").rglob("*.ckpt")
+    return ckpt, common
+
+
+def test_item9_bad_checkpoint_is_a_one_line_error_naming_it(smoke_checkpoint, tmp_path, capsys):
+    ckpt, common = smoke_checkpoint
+    good = ckpt.read_bytes()
+    bad = {
+        "missing": None,
+        "random": np.random.default_rng(0).bytes(4096),
+        "text": b"not a checkpoint\n",
+        "truncated": good[: len(good) // 2],
+        "empty": b"",
+    }
+    plain = tmp_path / "plain.ckpt"
+    torch.save(torch.load(ckpt, weights_only=True)["state_dict"], plain)
+    paths = {"plain": plain, "folder": tmp_path}
+    for name, data in bad.items():
+        paths[name] = tmp_path / f"{name}.ckpt"
+        if data is not None:
+            paths[name].write_bytes(data)
+    capsys.readouterr()
+    for stage in ("validate", "predict"):
+        for name, path in paths.items():
+            extra = ["--prediction.output_dir", str(tmp_path / "P")] if stage == "predict" else []
+            assert main([stage, *common, "--ckpt_path", str(path), *extra]) == 1, name
+            err = one_line_error(capsys, stage)
+            assert f"checkpoint '{path}'" in err, (name, err)
+    assert not (tmp_path / "P").exists()
+    assert "a plain state dict" in _err_of(["validate", *common, "--ckpt_path", str(plain)],
+                                           capsys)
+    assert "does not exist" in _err_of(["validate", *common, "--ckpt_path",
+                                        str(paths["missing"])], capsys)
+    assert main(["validate", *common, "--ckpt_path", str(ckpt)]) == 0  # the good one
+
+
+def _err_of(argv: list[str], capsys) -> str:
+    assert main(argv) == 1
+    return one_line_error(capsys, argv[0])
+
+
+def test_item17_checkpoint_of_another_network_or_grid_is_refused(smoke_checkpoint, tmp_path,
+                                                                  capsys):
+    ckpt, common = smoke_checkpoint
+    base = ["--ckpt_path", str(ckpt), "--prediction.output_dir", str(tmp_path / "P")]
+    err = _err_of(["predict", *common, *base,
+                   "--model.init_args.network.init_args.stage_widths", "[8, 16, 24]"], capsys)
+    assert "another network" in err and "stage_widths: checkpoint [8, 16, 16], configured " \
+                                          "[8, 16, 24]" in err and str(ckpt) in err
+    err = _err_of(["validate", *common, "--ckpt_path", str(ckpt),
+                   "--data.init_args.grid.bev_step", "0.25"], capsys)
+    assert "another grid" in err and "bev_step: checkpoint 0.3125, configured 0.25" in err
+    err = _err_of(["predict", *common, *base, "--data.init_args.grid.num_sweeps", "3"], capsys)
+    assert "num_sweeps" in err
+    assert not (tmp_path / "P").exists()
+
+
+# ----------------------------------------------------------------------------------- item 12
+
+
+@pytest.mark.parametrize(("section", "key", "value", "expected"), [
+    (None, "bogus_key", 1, "unknown key 'bogus_key'"),
+    ("data", "batch_sizee", 2, "unknown key 'data.init_args.batch_sizee'"),
+    ("data", "batch_size", "two", "data.init_args.batch_size: expected a <class 'int'>, got 'two'"),
+])
+def test_item12_every_command_validates_its_config_the_same_way(tmp_path, capsys, section, key,
+                                                                  value, expected):
+    raw = yaml.safe_load(SMOKE.read_text())
+    (raw if section is None else raw[section]["init_args"])[key] = value
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(yaml.safe_dump(raw))
+    out = tmp_path / "out"
+    runs = [("label", ["--out", str(out)]), ("fit", ["--trainer.default_root_dir", str(out)]),
+            ("validate", []), ("selftrain", ["--run_dir", str(out)])]
+    for command, extra in runs:
+        assert main([command, "--config", str(cfg), *extra]) == 1, command
+        err = capsys.readouterr().err
+        assert "usage:" not in err, (command, err)  # no 60-line dump
+        line = [x for x in err.splitlines() if "error:" in x]
+        assert len(line) == 1 and line[0].startswith(f"oyster {command}: error: "), err
+        assert expected in line[0], (command, line)
+        if command == "label":
+            assert str(cfg) in line[0]
+    assert not out.exists()
+
+
+# ------------------------------------------------------------------------------------ item 3
+
+
+def _children(pid: int) -> list[int]:
+    """Pids of the live processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat_file in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat_file.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat_file.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return False
+    return fields[0] != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_item3_label_workers_die_with_the_parent(tmp_path, sig):
+    cfg = synthetic_config(tmp_path / "c.yaml", num_logs=6, frames=40,
+                           azimuth_step_deg=0.5, max_range=60.0)
+    proc = subprocess.Popen([sys.executable, "-m", "oyster.cli", "label", "--config", cfg,
+                             "--out", str(tmp_path / "L"), "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    workers: list[int] = []
+    while time.monotonic() < deadline and len(workers) < 2:
+        workers = _children(proc.pid)
+        time.sleep(0.2)
+    assert len(workers) >= 2, "the workers did not start"
+    time.sleep(1.0)
+    proc.send_signal(sig)
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in workers), "orphaned workers"
+    store = tmp_path / "L"
+    before = sorted(p.name for p in store.iterdir()) if store.exists() else []
+    time.sleep(2.0)
+    after = sorted(p.name for p in store.iterdir()) if store.exists() else []
+    assert before == after  # nothing writes into the store after the command died
+    assert not [n for n in after if not n.endswith(".parquet")]  # no temporary file left

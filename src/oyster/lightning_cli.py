@@ -21,13 +21,16 @@ from typing import Any
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from oyster.data.datamodule import OysterDataModule
-from oyster.errors import OysterError
+from oyster.errors import ConfigError, OysterError
 from oyster.models.build import coerce_grid
 from oyster.models.detector import DetectorModule
 from oyster.models.prediction_writer import PredictionWriter
 from oyster.selftrain.settings import SelfTrainSettings
 
 STAGES = ("fit", "validate", "test", "predict")
+
+#: ``trainer.fit(ckpt_path=...)`` names Lightning resolves itself (not files).
+_LIGHTNING_CKPT_NAMES = ("last", "best", "hpc", "registry")
 
 
 def grid_channels(grid: Any) -> int:
@@ -57,6 +60,47 @@ class OysterCLI(LightningCLI):
         parser.add_argument("--imports", type=list[str] | None, default=None,
                             help="modules to import first: they register plug-in components")
 
+    def _parse_ckpt_path(self) -> None:
+        """Check ``--ckpt_path`` before Lightning reads it: the file is a loadable Lightning
+        checkpoint (:func:`~oyster.models.checkpoint.read_checkpoint`) of the configured network
+        and voxel grid (:func:`~oyster.models.checkpoint.check_config_matches`); otherwise a
+        one-line ``ConfigError`` names the file. Then LightningCLI takes the checkpoint's other
+        hyper-parameters (decoding settings) as it does by default."""
+        from oyster.models.checkpoint import check_config_matches, read_checkpoint
+
+        self._checkpoint: tuple[str, dict[str, Any]] | None = None
+        stage = self.config.get("subcommand")
+        path = self.config[stage].get("ckpt_path") if stage else None
+        if path and not (stage == "fit" and str(path) in _LIGHTNING_CKPT_NAMES):
+            ckpt = read_checkpoint(path)
+            cfg = self.config[stage]
+            check_config_matches(ckpt, cfg.get("model.init_args.network"),
+                                 cfg.get("data.init_args.grid"), path)
+            self._checkpoint = (str(path), ckpt)
+        super()._parse_ckpt_path()
+
+    def _check_checkpoint_weights(self) -> None:
+        """The checkpoint's weights fit the built model (every name and shape), before the
+        stage starts its data loaders."""
+        from oyster.models.checkpoint import check_architecture
+
+        checked = getattr(self, "_checkpoint", None)
+        self._checkpoint = None  # the weights are Lightning's to load: do not keep a copy
+        if checked is not None and isinstance(self.model, DetectorModule):
+            check_architecture(self.model, checked[1], checked[0])
+
+    def before_fit(self) -> None:
+        self._check_checkpoint_weights()
+
+    def before_validate(self) -> None:
+        self._check_checkpoint_weights()
+
+    def before_test(self) -> None:
+        self._check_checkpoint_weights()
+
+    def before_predict(self) -> None:
+        self._check_checkpoint_weights()
+
     def before_instantiate_classes(self) -> None:
         from oyster.registry import import_modules
 
@@ -85,21 +129,34 @@ def print_metrics_table(metrics: dict[str, Any], stage: str, model: Any) -> None
 
 
 def cli(args: Sequence[str] | None = None, run: bool = True) -> OysterCLI:
-    """Build (and by default run) the CLI on ``args`` = ``[stage, *options]``."""
+    """Build (and by default run) the CLI on ``args`` = ``[stage, *options]``.
+
+    A bad config key or value raises ``ConfigError``, one line that leads with the key.
+    """
     # `oyster fit ...` hands its own argv over as `args`, on purpose: not the mistake this warns of.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
-    return OysterCLI(
-        DetectorModule,
-        OysterDataModule,
-        subclass_mode_model=True,
-        subclass_mode_data=True,
-        args=list(args) if args is not None else None,
-        run=run,
-        auto_configure_optimizers=False,  # the optimiser is DetectorModule's (lr, weight_decay)
-        trainer_defaults={"accelerator": "auto"},
-        save_config_kwargs={"overwrite": True},
-        parser_kwargs={"parser_mode": "yaml"},
-    )
+    import argparse
+
+    from oyster.selftrain.config import describe_parse_error
+
+    try:
+        return OysterCLI(
+            DetectorModule,
+            OysterDataModule,
+            subclass_mode_model=True,
+            subclass_mode_data=True,
+            args=list(args) if args is not None else None,
+            run=run,
+            auto_configure_optimizers=False,  # the optimiser is DetectorModule's (lr, weight_decay)
+            trainer_defaults={"accelerator": "auto"},
+            save_config_kwargs={"overwrite": True},
+            # A bad key or value raises (ArgumentError) instead of printing the usage and exiting:
+            # the except below turns it into one line that leads with the key.
+            parser_kwargs={"parser_mode": "yaml", "exit_on_error": False,
+                           **{stage: {"exit_on_error": False} for stage in STAGES}},
+        )
+    except argparse.ArgumentError as exc:  # an unknown key, a mistyped value: one line
+        raise ConfigError(describe_parse_error(str(exc))) from None
 
 
 def main(args: Sequence[str] | None = None) -> int:

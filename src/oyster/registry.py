@@ -211,6 +211,91 @@ def check_arguments(factory: Callable[..., Any], kwargs: dict[str, Any], what: s
             problem = str(exc)
         raise ConfigError(f"{what}: {problem}.{hint} Accepted parameters: "
                           f"{', '.join(accepted) or '(none)'}") from None
+    check_types(factory, kwargs, what)
+
+
+def _type_hints(factory: Callable[..., Any]) -> dict[str, Any]:
+    """The annotations of ``factory``'s parameters (a class: its ``__init__``'s), resolved; ``{}``
+    when they cannot be resolved (a forward reference to a name not importable here)."""
+    import inspect
+    import typing
+
+    target = factory.__init__ if inspect.isclass(factory) else factory  # type: ignore[misc]
+    try:
+        return typing.get_type_hints(target)
+    except Exception:  # noqa: BLE001 - resolve what can be resolved, one parameter at a time
+        pass
+    out: dict[str, Any] = {}
+    namespace = getattr(target, "__globals__", {})
+    for name, ann in getattr(target, "__annotations__", {}).items():
+        try:
+            out[name] = eval(ann, dict(namespace)) if isinstance(ann, str) else ann  # noqa: S307
+        except Exception:  # noqa: BLE001 - an unresolvable annotation is not checked
+            continue
+    return out
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether ``value`` (as parsed from JSON/YAML) fits the annotation ``hint``.
+
+    Checked: ``int``, ``float`` (an int is accepted), ``bool``, ``str``, ``None``, ``Literal``,
+    unions / ``Optional``, ``list`` / ``tuple`` / ``Sequence`` (their items too) and ``dict`` /
+    ``Mapping``. Any other annotation (a class the factory coerces itself, ``Any``) accepts
+    everything: this check refuses only what is certainly wrong.
+    """
+    import collections.abc as abc
+    import types
+    import typing
+
+    if hint is Any:
+        return True
+    if hint is type(None) or hint is None:
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is typing.Literal:
+        return any(value == a and type(value) is type(a) for a in args)
+    if origin is typing.Union or origin is types.UnionType:
+        return any(_matches(value, a) for a in args)
+    if origin in (list, tuple, abc.Sequence) or hint in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            return len(args) == len(value) and all(map(_matches, value, args))
+        item = args[0] if args else Any
+        return all(_matches(v, item) for v in value)
+    if origin in (dict, abc.Mapping) or hint is dict:
+        return isinstance(value, abc.Mapping)
+    return True
+
+
+
+def _describe(hint: Any) -> str:
+    """``float``, ``int | None``, ``Literal['a', 'b']``: an annotation as written."""
+    import typing
+
+    if isinstance(hint, type) and not typing.get_args(hint):
+        return hint.__name__
+    return str(hint).replace("typing.", "").replace("NoneType", "None")
+
+
+def check_types(factory: Callable[..., Any], kwargs: dict[str, Any], what: str) -> None:
+    """Raise ``ConfigError`` when a value of ``kwargs`` does not fit ``factory``'s annotation of
+    that parameter (:func:`_matches`), naming ``what``, the parameter, the expected type and the
+    value given: ``labeler 'dbscan': parameter 'eps' must be float, got 'big' (str)``."""
+    hints = _type_hints(factory)
+    for name, value in kwargs.items():
+        hint = hints.get(name, Any)
+        if not _matches(value, hint):
+            raise ConfigError(f"{what}: parameter {name!r} must be {_describe(hint)}, got "
+                              f"{value!r} ({type(value).__name__})")
 
 
 def _qualname(obj: Any) -> str:
@@ -231,6 +316,7 @@ __all__ = [
     "REFINERS",
     "DETECTORS",
     "check_arguments",
+    "check_types",
     "import_modules",
     "load_plugins",
     "PLUGIN_GROUP",

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
+import os
 import re
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any
 
@@ -27,13 +29,91 @@ def parse_shard(shard: str | None) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def die_with_parent(parent_pid: int, poll_s: float = 1.0) -> None:
+    """Make this (worker) process end when its parent does, however the parent died.
+
+    On Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` asks the kernel to kill us when the parent
+    exits (SIGKILL included); everywhere, a daemon thread also polls the parent's pid and exits
+    the process once the parent is gone (we are re-parented). Without this, a killed
+    ``oyster label --workers N`` leaves workers writing logs into the store after the command
+    died, then sitting idle forever.
+    """
+    import os
+    import signal
+    import sys
+    import threading
+    import time
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the watchdog below still works
+            pass
+    if os.getppid() != parent_pid:  # the parent died before we got here
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(poll_s)
+
+    threading.Thread(target=watch, name="oyster-parent-watchdog", daemon=True).start()
+
+
 def _init_worker(spec: Any, name: str, params: dict[str, Any], out: str, round_: int,
-                 recorded: dict[str, Any]) -> None:
+                 recorded: dict[str, Any], parent_pid: int | None = None) -> None:
+    import signal
+
     from oyster.data.sources.base import build_source
+
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group: the parent alone handles it (it stops the pool).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     from oyster.registry import LABELERS
 
     _WORKER.update(source=build_source(spec), labeler=LABELERS.build(name, **params),
                    out=out, name=name, round=round_, recorded=recorded)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Within the block, SIGTERM raises ``KeyboardInterrupt`` (as Ctrl-C does), so that a
+    terminated ``oyster label`` stops its workers instead of dying and leaving them behind."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued logs and end the workers now (a worker mid-log is killed: its file is
+    written atomically, so nothing partial is left)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.kill()
 
 
 def _work(log_id: str) -> tuple[str, int]:
@@ -153,6 +233,7 @@ def label(
     from oyster.labelstore import LabelStore
     from oyster.outputs import check_output_dir
     from oyster.registry import LABELERS
+    from oyster.selftrain.config import check_config_file
     from oyster.selftrain.settings import labeler_params_for
     from oyster.selftrain.steps import seed_labels
 
@@ -161,6 +242,9 @@ def label(
         raise ConfigError(f"--workers must be >= 1, got {workers}")
     check_output_dir(out, "--out", "oyster label")  # before any log is clustered
     spec = source_spec(config)
+    # The whole config, as `oyster fit` reads it: an unknown or mistyped key is an error here
+    # too, not ignored because labelling reads only the source and the splits.
+    check_config_file(config)
     # The source's preset, then the config's selftrain.labeler_params, then --params: the same
     # rule as `oyster selftrain`, so both label a config's data alike.
     params = labeler_params_for(config, labeler, params)
@@ -200,15 +284,23 @@ def label(
                 bar.update()
         else:
             ctx = multiprocessing.get_context("spawn")  # safe with torch/BLAS threads in the parent
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx,
-                                     initializer=_init_worker,
-                                     initargs=(spec, labeler, params, out, round,
-                                               recorded)) as pool:
-                for fut in as_completed([pool.submit(_work, log_id) for log_id in todo]):
-                    _, n_boxes = fut.result()
-                    summary["boxes"] += n_boxes
-                    summary["labelled"] += 1
-                    bar.update()
+            pool = ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx,
+                                       initializer=_init_worker,
+                                       initargs=(spec, labeler, params, out, round, recorded,
+                                                 os.getpid()))
+            try:
+                with _sigterm_as_interrupt():
+                    for fut in as_completed([pool.submit(_work, log_id) for log_id in todo]):
+                        _, n_boxes = fut.result()
+                        summary["boxes"] += n_boxes
+                        summary["labelled"] += 1
+                        bar.update()
+            except BaseException:
+                # Ctrl-C, SIGTERM or a failed log: stop now, not after every queued log. Each
+                # file is written atomically, so a log cut short leaves no partial file.
+                _stop_pool(pool)
+                raise
+            pool.shutdown(wait=True)
     print(f"oyster label: {summary['labelled']} log(s) labelled, {summary['skipped']} skipped "
           f"(already in {out}), {summary['boxes']} boxes")
     return summary

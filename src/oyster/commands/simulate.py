@@ -40,6 +40,7 @@ def simulate(
     from oyster.data.sources.folder import write_log
     from oyster.data.sources.synthetic import SyntheticSource
     from oyster.outputs import check_output_dir
+    from oyster.registry import check_arguments
 
     check_output_dir(out, "--out", "oyster simulate")
     opts = dict(options or {})
@@ -47,6 +48,9 @@ def simulate(
     if clash:
         raise ConfigError(f"oyster simulate: give {clash} as --logs/--frames/--seed, not in "
                           "--options")
+    # The registry's check of every component's arguments: an unknown option (with the closest
+    # name) or a mistyped value is an error naming it, before anything is written.
+    check_arguments(SyntheticSource, opts, "oyster simulate --options")
     source = SyntheticSource(num_logs=logs, frames_per_log=frames, seed=seed, **opts)
     root = Path(out)
     existing = [x for x in source.log_ids() if (root / x / "poses.parquet").exists()]

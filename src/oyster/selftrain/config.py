@@ -48,14 +48,19 @@ def _quiet_cli(cls: type, args: Mapping[str, Any] | Sequence[str]) -> Any:
         return cls(args=dict(args) if isinstance(args, Mapping) else list(args), **_cli_kwargs())
 
 
-def parse_only_cli(args: Mapping[str, Any] | Sequence[str]) -> Any:
+def parse_only_cli(args: Mapping[str, Any] | Sequence[str], set_seed: bool = True) -> Any:
     """The LightningCLI of ``oyster fit`` parsed on ``args`` (a config mapping or an argv list),
-    every default resolved, nothing built."""
+    every default resolved, nothing built. ``set_seed=False`` leaves the global random state
+    alone (a check only: ``seed_everything`` is not resolved)."""
     from oyster.lightning_cli import OysterCLI
 
     class _ParseOnly(OysterCLI):
         def instantiate_classes(self) -> None:  # resolve defaults, build nothing
             pass
+
+        def _set_seed(self) -> None:
+            if set_seed:
+                super()._set_seed()
 
     return _quiet_cli(_ParseOnly, args)
 
@@ -98,6 +103,50 @@ def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return own, overrides
 
 
+def describe_parse_error(message: str) -> str:
+    """jsonargparse's nested error message as one line that leads with the key.
+
+    ``Parser key "data": ... Problem with given class_path ...: Parser key "batch_size":
+    Expected a <class 'int'>. Got value: two`` becomes ``data.init_args.batch_size: expected a
+    <class 'int'>, got 'two'``; ``Option 'bogus_key' is not accepted`` (inside ``data``'s class)
+    becomes ``unknown key 'data.init_args.bogus_key'``. The union's ``None`` alternative
+    (``Expected a <class 'NoneType'>``) is skipped; anything unrecognised is its first line.
+    """
+    import re
+
+    lines = [ln for ln in str(message).splitlines() if ln.strip()]
+    stack: list[tuple[int, str]] = []  # (indent, dotted key so far)
+    in_class = False
+    for ln in lines:
+        indent, text = len(ln) - len(ln.lstrip()), ln.strip().lstrip("- ").strip()
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        here = stack[-1][1] if stack else ""
+        key = re.fullmatch(r'Parser key "([^"]+)":?', text)
+        if key:
+            sep = ".init_args." if in_class and here else "."
+            stack.append((indent, f"{here}{sep}{key.group(1)}" if here else key.group(1)))
+            in_class = False
+            continue
+        if text.startswith("Problem with given class_path"):
+            in_class = True
+            continue
+        if "NoneType" in text or text.startswith(("Does not validate", "Subtypes:", "Errors:",
+                                                  "Given value")):
+            continue
+        option = (re.search(r"Option '([^']+)' is not accepted", text)
+                  or re.search(r"does not accept option '([^']+)'", text))
+        if option:
+            sep = ".init_args." if in_class and here else "."
+            full = f"{here}{sep}{option.group(1)}" if here else option.group(1)
+            return f"unknown key {full!r} (not accepted)"
+        got = re.fullmatch(r"Expected a (.+?)\. Got value: (.*)", text)
+        if got:
+            return f"{here or 'value'}: expected a {got.group(1)}, got {got.group(2)!r}"
+        return f"{here}: {text}" if here else text
+    return lines[0].strip() if lines else "invalid config"
+
+
 def resolve_config(config: Mapping[str, Any], overrides: Sequence[str] = ()
                    ) -> tuple[dict[str, Any], SelfTrainSettings]:
     """The fully resolved fit config (every default filled in) and the ``selftrain`` settings.
@@ -123,8 +172,7 @@ def resolve_config(config: Mapping[str, Any], overrides: Sequence[str] = ()
     except SystemExit as exc:  # --help, or an error jsonargparse still reports by exiting
         raise ConfigError(f"selftrain: invalid config (exit status {exc.code})") from None
     except argparse.ArgumentError as exc:  # what jsonargparse raises for a bad key or value
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        raise ConfigError(f"selftrain: {' '.join(lines[:2]) or type(exc).__name__}") from None
+        raise ConfigError(f"selftrain: {describe_parse_error(str(exc))}") from None
     fit = yaml.safe_load(parsed.parser.dump(parsed.config))
     settings = coerce_settings(fit.pop("selftrain", None))
     if fit.get("imports") is None:
@@ -137,6 +185,32 @@ def resolve_config(config: Mapping[str, Any], overrides: Sequence[str] = ()
         settings = settings.replace(labeler_params=params)
     check_components(settings)
     return fit, settings
+
+
+def check_config_file(config: str | Mapping[str, Any], command: str | None = None) -> None:
+    """Check a config the way ``oyster fit`` does (the one LightningCLI parser, parse only, every
+    section: an unknown key or a mistyped value is an error), for commands that read only part
+    of it (``oyster label`` reads the source and the splits).
+
+    Raises ``ConfigError`` ``"[COMMAND: ]config 'PATH': KEY: what is wrong"`` (``oyster.cli``
+    already starts the line with the command).
+    """
+    import yaml
+
+    from oyster.config import load_config
+
+    where = f"config {config!r}" if isinstance(config, str) else "config"
+    where = f"{command}: {where}" if command else where
+    cfg = copy.deepcopy(load_config(config) if isinstance(config, str) else dict(config))
+    # The sections this command does not read may be left out (their defaults are checked).
+    cfg.setdefault("model", {"class_path": "oyster.models.DetectorModule"})
+    cfg.setdefault("data", {"class_path": "oyster.data.OysterDataModule"})
+    try:
+        parse_only_cli(["--config", yaml.safe_dump(dict(cfg))], set_seed=False)
+    except SystemExit as exc:
+        raise ConfigError(f"{where}: invalid (exit status {exc.code})") from None
+    except argparse.ArgumentError as exc:
+        raise ConfigError(f"{where}: {describe_parse_error(str(exc))}") from None
 
 
 def check_components(settings: SelfTrainSettings) -> None:
@@ -178,5 +252,6 @@ def get_path(cfg: Mapping[str, Any], dotted: str, default: Any = None) -> Any:
     return node
 
 
-__all__ = ["CONFIG_SECTIONS", "check_components", "full_config", "get_path", "instantiate_cli",
-           "parse_only_cli", "resolve_config", "set_path", "split_overrides"]
+__all__ = ["CONFIG_SECTIONS", "check_components", "check_config_file", "describe_parse_error",
+           "full_config", "get_path", "instantiate_cli", "parse_only_cli", "resolve_config",
+           "set_path", "split_overrides"]

@@ -32,6 +32,7 @@ from __future__ import annotations
 import copy
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -204,9 +205,17 @@ class SelfTrainingLoop:
         clear_failure(rd.root)
         for k in rd.round_indices():  # leftovers of an interrupted attempt
             rd.clean_unfinished(k)
+        self.warn_without_validation()
         for name, func in steps:
             if rd.done(name):
-                continue
+                missing = self.missing_outputs(name)
+                if not missing:
+                    continue
+                print(f"oyster selftrain: warning: {name} is recorded complete but its output "
+                      f"{str(missing[0])!r} is missing"
+                      f"{f' (and {len(missing) - 1} more)' if len(missing) > 1 else ''}: "
+                      "redoing the step", file=sys.stderr)
+                rd.unmark(name)
             k = StepName.parse(name).round
             print(f"oyster selftrain: {name}")
             start = time.perf_counter()
@@ -231,12 +240,59 @@ class SelfTrainingLoop:
         follower = StepFollower(self.run_dir)
         follower.wait_started()
         for name, func in steps:
-            if follower.done(name):
+            # Rank 0 redoes a recorded step whose output has gone (missing_outputs): so do we.
+            if follower.done(name) and not (self.collective(name) and self.missing_outputs(name)):
                 continue
             if self.collective(name):
                 func()
             follower.wait_done(name)
         return []
+
+    def missing_outputs(self, step: str) -> list[Path]:
+        """The outputs of ``step`` that are not on disk (``[]``: all there).
+
+        A step is recorded complete only once its outputs are in place, so a missing one was
+        deleted since (by hand, a cleanup script): the step must be redone rather than skipped.
+        A label store counts as present when every log of its split has a file.
+        """
+        from oyster.labelstore import LabelStore
+
+        name = StepName.parse(step)
+        k, rd = name.round, self.run_dir
+        stores: list[tuple[Path, str | None]] = []
+        files: list[Path] = []
+        if name.kind == "seed":
+            stores += [(rd.labels(0), self.train_split), (rd.round_dir(0) / "seed_val",
+                                                          self.val_split)]
+        elif name.kind == "refine":
+            stores.append((rd.targets(k), self.train_split))
+        elif name.kind == "fit":
+            files.append(rd.checkpoint(k))
+        elif name.kind == "predict":
+            stores.append((rd.labels(k + 1), self.train_split))
+        elif name.kind == "eval":
+            files.append(rd.metrics(k))
+            if k <= self.settings.rounds:
+                stores.append((rd.round_dir(k) / "val_detections", self.val_split))
+        missing = [p for p in files if not p.is_file()]
+        for root, split in stores:
+            logs = self.split_logs(split)
+            if not logs:
+                continue
+            store = LabelStore(root)
+            missing += [store.path(log) for log in logs if not store.has(log)]
+        return missing
+
+    def warn_without_validation(self) -> None:
+        """Warn on stderr, before any work, when the validation split is empty or missing: the
+        run then trains every round but reports no detector metric."""
+        if self.split_logs(self.val_split):
+            return
+        what = ("no data.init_args.val_split is set" if self.val_split is None
+                else f"the validation split {self.val_split!r} has no logs")
+        print(f"oyster selftrain: warning: {what}: the run trains every round but reports no "
+              "detector metric (set data.init_args.val_split to a split of logs with ground "
+              "truth)", file=sys.stderr)
 
     # -- data access -----------------------------------------------------------------------
     @property

@@ -213,6 +213,15 @@ class RunDir:
                 state.setdefault("processes", {})[step] = int(processes)
             self.save()
 
+    def unmark(self, step: str) -> None:
+        """Forget that ``step`` is complete (its output has gone: it is redone)."""
+        state = self.load()
+        if step in state["completed"]:
+            state["completed"].remove(step)
+            state.get("seconds", {}).pop(step, None)
+            state.get("processes", {}).pop(step, None)
+            self.save()
+
     def completed(self, fresh: bool = False) -> list[str]:
         """The completed steps; ``fresh`` re-reads ``state.json`` (another process writes it)."""
         if fresh:

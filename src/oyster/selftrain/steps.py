@@ -324,7 +324,7 @@ def fit_round(cfg: Mapping[str, Any], targets: Path, partial: Path, final: Path,
               "y_min": train_region.y_min, "y_max": train_region.y_max})
     cli = instantiate_cli(cfg)
     model, dm, trainer = cli.model, cli.datamodule, cli.trainer
-    ckpt_path = str(partial) if partial.is_file() else None
+    ckpt_path = str(partial) if usable_partial(partial) else None
     if ckpt_path is None and init_from is not None:
         state = torch.load(init_from, map_location="cpu", weights_only=True)
         model.load_state_dict(state["state_dict"])
@@ -336,6 +336,28 @@ def fit_round(cfg: Mapping[str, Any], targets: Path, partial: Path, final: Path,
     if trainer.is_global_zero:
         os.replace(tmp, final)
         remove(partial.parent)
+
+
+def usable_partial(partial: Path) -> bool:
+    """Whether the epoch checkpoint ``partial`` exists and loads (``weights_only=True``).
+
+    One that does not load (truncated by a disk fault, emptied, overwritten) would make every
+    rerun crash in the fit: it is removed, with a warning on stderr, and the fit starts afresh.
+    """
+    from oyster.errors import ConfigError
+    from oyster.models.checkpoint import read_checkpoint
+    from oyster.selftrain.state import remove
+
+    if not partial.is_file():
+        return False
+    try:
+        read_checkpoint(partial)
+    except ConfigError as exc:
+        print(f"oyster selftrain: warning: the unfinished fit's epoch checkpoint does not load: "
+              f"{exc}; removing it and redoing the fit from its start", file=sys.stderr)
+        remove(partial.parent)
+        return False
+    return True
 
 
 def predict_round(cfg: Mapping[str, Any], checkpoint: Path, out: Path, split: str,
@@ -377,4 +399,5 @@ def complete_store(store_dir: str | os.PathLike[str], source: Any, log_ids: Sequ
 
 __all__ = ["RefineOptions", "RefinedLog", "StepName", "complete_store", "fit_round",
            "initial_region", "log_poses", "min_frames_for_kept", "predict_round",
-           "refine_labels", "refine_log_labels", "round_config", "seed_labels", "step_seed"]
+           "refine_labels", "refine_log_labels", "round_config", "seed_labels", "step_seed",
+           "usable_partial"]
