@@ -211,7 +211,8 @@ def _write_store(root, source, log_id, t):
         if k == 5:
             b = Boxes.concatenate([b, Boxes.from_bev(np.array([[3.0, -30.0, 1, 1, 0]]), [0.5])])
         frames.append(Boxes.empty(["score"]) if k in (0, 7) else b)
-    LabelStore(root).write(log_id, frames, timestamps_ns=np.arange(t) * 100_000_000,
+    # The source's timestamps, as a store made on it records them (refine checks them).
+    LabelStore(root).write(log_id, frames, timestamps_ns=source.timestamps(log_id)[:t],
                            round=0, source="dbscan")
     return frames
 

@@ -841,3 +841,37 @@ def test_item3_label_workers_die_with_the_parent(tmp_path, sig):
     after = sorted(p.name for p in store.iterdir()) if store.exists() else []
     assert before == after  # nothing writes into the store after the command died
     assert not [n for n in after if not n.endswith(".parquet")]  # no temporary file left
+
+
+# ------------------------------------------------------------------------------------ item 7
+
+
+def test_item7_a_store_of_another_source_is_refused_where_it_meets_the_source(tmp_path, capsys):
+    """fit (the data module's label check) and refine accepted a store whose frames or
+    timestamps are not the source's: one check (LabelStore.check_source) refuses it."""
+    from oyster.data.datamodule import OysterDataModule
+    from oyster.data.voxelize import VoxelGrid
+
+    cfg = synthetic_config(tmp_path / "c.yaml")
+    store = LabelStore(tmp_path / "shifted")
+    src = SyntheticSource(num_logs=2, frames_per_log=3, **FAST)
+    for log in src.log_ids():
+        store.write(log, [Boxes.empty()] * 3, timestamps_ns=src.timestamps(log) + 5_000_000_000,
+                    round=0, source="dbscan")
+    assert main(["refine", "--labels", str(store.root), "--out", str(tmp_path / "r"),
+                 "--config", cfg]) == 1
+    assert "frame 0: timestamp" in one_line_error(capsys, "refine")
+    dm = OysterDataModule({"name": "synthetic", "options": {"num_logs": 2, "frames_per_log": 3,
+                                                            **FAST}},
+                          labels=str(store.root), splits={"train": ["synth-000"]},
+                          val_split=None, test_split=None,
+                          grid=VoxelGrid(bev_step=1.25, num_sweeps=1), num_workers=0)
+    with pytest.raises(DataError, match="log 'synth-000', frame 0: timestamp"):
+        dm.setup("fit")
+    # A store with more frames than the source's log: refused too.
+    long = LabelStore(tmp_path / "long")
+    long.write("synth-000", [Boxes.empty()] * 5, round=0, source="dbscan")
+    with pytest.raises(DataError, match="frame 4, but the source's log has 3 frames"):
+        long.check_source("synth-000", src, complete=False)
+    # The right store passes.
+    assert small_store(tmp_path / "ok").check_source("synth-000", src).num_frames == 3

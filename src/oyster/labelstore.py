@@ -249,6 +249,33 @@ class LabelStore:
             params=meta.get("params"),
         )
 
+    def check_source(self, log_id: str, source: Any, complete: bool = True) -> LogInfo:
+        """Check that the file of ``log_id`` was made on this ``source``'s log; return its info.
+
+        Its frame indices must be frames of the source's log and its recorded timestamps the
+        source's timestamps of those frames; with ``complete``, it must also cover every frame.
+        A mismatch (labels made on another source, config or version of the data) is a
+        ``DataError`` naming the store, the log, the frame and both values.
+        """
+        info = self.info(log_id)
+        where = f"label store {str(self.root)!r}, log {log_id!r}"
+        n = int(source.num_frames(log_id))
+        if complete and info.num_frames != n:
+            raise DataError(f"{where}: {info.num_frames} frames, but the source's log has {n} "
+                            "(labels made on another source or config?)")
+        if len(info.frame_indices) and int(info.frame_indices.max()) >= n:
+            raise DataError(f"{where}: frame {int(info.frame_indices.max())}, but the source's "
+                            f"log has {n} frames (labels made on another source or config?)")
+        if info.timestamps_ns is not None and len(info.frame_indices):
+            ts = np.asarray(source.timestamps(log_id), dtype=np.int64)[info.frame_indices]
+            bad = np.flatnonzero(info.timestamps_ns != ts)
+            if len(bad):
+                i = int(bad[0])
+                raise DataError(f"{where}, frame {int(info.frame_indices[i])}: timestamp "
+                                f"{int(info.timestamps_ns[i])} ns, but the source's frame is at "
+                                f"{int(ts[i])} ns (labels made on another source?)")
+        return info
+
     def metadata(self, log_id: str) -> dict[str, Any]:
         """The file's metadata: ``schema_version``, ``num_frames``, ``frame_indices`` (sorted),
         ``timestamps_ns`` (or None), ``columns`` (optional Boxes columns present), ``round``,

@@ -15,8 +15,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from oyster.errors import ConfigError, DataError
 from oyster.structures import FULL_RANGE, Region
 
@@ -80,7 +78,8 @@ def evaluate(
                               f"splits: {sorted(by_split)}")
         log_ids = by_split[split]
     for log_id in log_ids:
-        _check_frames(store, source, log_id, labels)
+        if store.has(log_id):
+            store.check_source(log_id, source)
     missing = [log for log in log_ids if not store.has(log)]
     if missing:
         print(f"oyster evaluate: warning: {len(missing)} log(s) of the split have no labels in "
@@ -127,27 +126,6 @@ def _region(cfg: dict[str, Any]) -> Region:
         return Region.coerce(region)
     except (DataError, TypeError, ValueError) as exc:
         raise ConfigError(f"config key 'data.init_args.grid.region': {exc}") from exc
-
-
-def _check_frames(store: Any, source: Any, log_id: str, labels: str) -> None:
-    """The store's log must be of this source's log: same frame count and timestamps."""
-    if not store.has(log_id):
-        return
-    info = store.info(log_id)
-    n = source.num_frames(log_id)
-    if info.num_frames != n:
-        raise DataError(f"oyster evaluate: label store {labels!r}, log {log_id!r}: "
-                        f"{info.num_frames} frames, but the source's log has {n} "
-                        "(labels made on another source or config?)")
-    if info.timestamps_ns is not None:
-        ts = source.timestamps(log_id)[info.frame_indices]
-        bad = np.flatnonzero(info.timestamps_ns != ts)
-        if len(bad):
-            i = int(bad[0])
-            raise DataError(f"oyster evaluate: label store {labels!r}, log {log_id!r}, frame "
-                            f"{int(info.frame_indices[i])}: timestamp {int(info.timestamps_ns[i])}"
-                            f" ns, but the source's frame is at {int(ts[i])} ns (labels made on "
-                            "another source?)")
 
 
 def _gt_counts(gt: Any, log_ids: list[str], region: Region) -> dict[str, int]:

@@ -195,7 +195,8 @@ class OysterDataModule(L.LightningDataModule):
                     f"label store {self.labels}: no labels for training log {log!r} "
                     f"(expected file {store.path(log)}; logs present: {store.logs()[:10]})"
                 )
-            have = set(store.info(log).frame_indices.tolist())
+            have = set(store.check_source(log, self.source, complete=False)
+                       .frame_indices.tolist())
             missing = [i for i in frames if i not in have]
             if missing:
                 raise DataError(

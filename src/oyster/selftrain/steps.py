@@ -212,7 +212,7 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
 
     if not store.has(log_id):
         raise DataError(f"{store.root}: no labels for log {log_id!r}")
-    info = store.info(log_id)
+    info = store.check_source(log_id, source, complete=False)
     boxes = store.read(log_id)
     frames = info.frame_indices
     poses = log_poses(source, log_id, frames, str(store.root))
