@@ -775,8 +775,13 @@ def test_item12_every_command_validates_its_config_the_same_way(tmp_path, capsys
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump(raw))
     out = tmp_path / "out"
+    store = small_store(tmp_path / "store", logs=("synth-000",))
     runs = [("label", ["--out", str(out)]), ("fit", ["--trainer.default_root_dir", str(out)]),
-            ("validate", []), ("selftrain", ["--run_dir", str(out)])]
+            ("validate", []), ("selftrain", ["--run_dir", str(out)]),
+            ("refine", ["--labels", str(store.root), "--out", str(out)]),
+            ("evaluate", ["--labels", str(store.root)]),
+            ("show", ["--out", str(out / "bev.png")]), ("check", []),
+            ("export", ["--labels", str(store.root), "--format", "av2", "--out", str(out)])]
     for command, extra in runs:
         assert main([command, "--config", str(cfg), *extra]) == 1, command
         err = capsys.readouterr().err

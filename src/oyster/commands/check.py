@@ -167,6 +167,11 @@ def check(
 
     if out is not None:
         check_output_file(out, "--out", "oyster check")
+    if config:
+        # The whole config, as `oyster fit` reads it (an unknown or mistyped key is an error).
+        from oyster.selftrain.config import check_config_file
+
+        check_config_file(config)
     spec = source_spec(load_config(config)) if config else SourceSpec()
     source = build_source(spec)
     ids = list(log) if log else source.log_ids()

@@ -57,6 +57,11 @@ def evaluate(
         check_not_input("oyster evaluate", {"--labels": labels}, {"--out": out})
         check_output_file(out, "--out", "oyster evaluate")
     cfg = load_config(config) if config else {}
+    if config:
+        # The whole config, as `oyster fit` reads it (an unknown or mistyped key is an error).
+        from oyster.selftrain.config import check_config_file
+
+        check_config_file(config)
     spec = source_spec(cfg) if config else SourceSpec()
     source = build_source(spec)
     rule = evaluated_gt(cfg)

@@ -51,7 +51,10 @@ def export(
     if config is not None:
         from oyster.config import source_spec
         from oyster.data.sources.base import build_source
+        from oyster.selftrain.config import check_config_file
 
+        # The whole config, as `oyster fit` reads it (an unknown or mistyped key is an error).
+        check_config_file(config)
         source = build_source(source_spec(config))
     summary = export_store(labels, format, out, source=source, logs=logs,
                            default_category=default_category, default_height=default_height,

@@ -90,6 +90,10 @@ def refine(
             raise DataError(f"oyster refine: --log {log!r} has no labels in {labels!r}")
         if out is None:
             chosen = [log]
+    # The whole config, as `oyster fit` reads it (an unknown or mistyped key is an error).
+    from oyster.selftrain.config import check_config_file
+
+    check_config_file(config)
     source = build_source(source_spec(config))
     options = RefineOptions(tracker=tracker, short_filter=short_filter, long_refine=long_refine,
                             q=q, percentile=percentile)

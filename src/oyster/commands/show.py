@@ -65,6 +65,11 @@ def show_figure(
 
     if region not in REGIONS:
         raise ConfigError(f"oyster show: --region must be one of {sorted(REGIONS)}, got {region!r}")
+    if config:
+        # The whole config, as `oyster fit` reads it (an unknown or mistyped key is an error).
+        from oyster.selftrain.config import check_config_file
+
+        check_config_file(config)
     spec = source_spec(load_config(config)) if config else SourceSpec()
     source = build_source(spec)
     if log is not None:
