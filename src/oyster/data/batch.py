@@ -85,8 +85,35 @@ class Sample:
     meta: SampleMeta
 
 
+class _TensorBatch:
+    """What both batch kinds share: the batch size, and moving or pinning every tensor field
+    (each subclass's ``_map`` applies a function to its tensors; the rest is shared as is)."""
+
+    meta: list[SampleMeta]
+
+    def _map(self, fn: Callable[[torch.Tensor], torch.Tensor]) -> Any:
+        raise NotImplementedError
+
+    @property
+    def batch_size(self) -> int:
+        """B."""
+        return len(self.meta)
+
+    def to(self, device: Device, non_blocking: bool | None = None) -> Any:
+        """A copy with the tensors on ``device`` (grid, ``gt`` and ``meta`` are shared).
+
+        ``non_blocking=None`` copies asynchronously to CUDA (from pinned memory it overlaps).
+        """
+        nb = _auto_non_blocking(device, non_blocking)
+        return self._map(lambda t: _move(t, device, nb))
+
+    def pin_memory(self) -> Any:
+        """A copy with the tensors in page-locked memory (the DataLoader's ``pin_memory``)."""
+        return self._map(lambda t: t.pin_memory())
+
+
 @dataclass(frozen=True)
-class SweepBatch:
+class SweepBatch(_TensorBatch):
     """B voxelised samples: the batch contract with :mod:`oyster.models` (``docs/pipeline.md``).
 
     Attributes:
@@ -110,11 +137,6 @@ class SweepBatch:
     bev: torch.Tensor | None = None
 
     @property
-    def batch_size(self) -> int:
-        """B."""
-        return len(self.meta)
-
-    @property
     def device(self) -> torch.device:
         return self.voxels.device
 
@@ -124,17 +146,6 @@ class SweepBatch:
             ignore=[fn(i) for i in self.ignore], bev=None if self.bev is None else fn(self.bev),
         )
 
-    def to(self, device: Device, non_blocking: bool | None = None) -> SweepBatch:
-        """A copy with the tensors on ``device`` (grid, ``gt`` and ``meta`` are shared).
-
-        ``non_blocking=None`` copies asynchronously to CUDA (from pinned memory it overlaps).
-        """
-        nb = _auto_non_blocking(device, non_blocking)
-        return self._map(lambda t: _move(t, device, nb))
-
-    def pin_memory(self) -> SweepBatch:
-        """A copy with the tensors in page-locked memory (the DataLoader's ``pin_memory``)."""
-        return self._map(lambda t: t.pin_memory())
 
 
 # ----------------------------------------------------------------------------- the device path
@@ -175,7 +186,7 @@ class PointsSample:
 
 
 @dataclass(frozen=True)
-class PointsBatch:
+class PointsBatch(_TensorBatch):
     """B samples' raw sweeps (device path); :meth:`voxelize` makes the :class:`SweepBatch`.
 
     Attributes:
@@ -203,11 +214,6 @@ class PointsBatch:
     min_norm: float = 0.1
 
     @property
-    def batch_size(self) -> int:
-        """B."""
-        return len(self.meta)
-
-    @property
     def device(self) -> torch.device:
         return self.points.device
 
@@ -219,14 +225,6 @@ class PointsBatch:
             boxes=[fn(b) for b in self.boxes], ignore=[fn(i) for i in self.ignore],
         )
 
-    def to(self, device: Device, non_blocking: bool | None = None) -> PointsBatch:
-        """A copy with the tensors on ``device`` (grid, ``gt`` and ``meta`` are shared)."""
-        nb = _auto_non_blocking(device, non_blocking)
-        return self._map(lambda t: _move(t, device, nb))
-
-    def pin_memory(self) -> PointsBatch:
-        """A copy with the tensors in page-locked memory."""
-        return self._map(lambda t: t.pin_memory())
 
     def voxelize(self) -> SweepBatch:
         """Ray drop, motion-compensate and voxelise on the batch's device (torch ops).

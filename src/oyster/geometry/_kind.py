@@ -69,6 +69,18 @@ def _float_dtype(t: torch.Tensor) -> torch.dtype:
     return torch.float64
 
 
+def _numeric_array(value: Any, name: str) -> np.ndarray:
+    """``value`` (an array or nested lists) as a numeric numpy array; ``DataError`` naming
+    ``name`` otherwise."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"geometry: {name} must be an array or tensor, got {type(value)}") from exc
+    if arr.dtype == object or arr.dtype.kind not in "biuf":
+        raise DataError(f"geometry: {name} must be numeric, got dtype {arr.dtype}")
+    return arr
+
+
 def as_tensors(*values: Any, names: tuple[str, ...], float_: bool = True) -> tuple[Kind, list]:
     """Convert numpy arrays / tensors / nested lists to tensors on one device and one float dtype.
 
@@ -84,14 +96,7 @@ def as_tensors(*values: Any, names: tuple[str, ...], float_: bool = True) -> tup
             device = value.device if device is None else device
             tensors.append(value)
             continue
-        try:
-            arr = np.asarray(value)
-        except (TypeError, ValueError) as exc:
-            raise DataError(
-                f"geometry: {name} must be an array or tensor, got {type(value)}"
-            ) from exc
-        if arr.dtype == object or arr.dtype.kind not in "biuf":
-            raise DataError(f"geometry: {name} must be numeric, got dtype {arr.dtype}")
+        arr = _numeric_array(value, name)
         tensors.append(torch.from_numpy(np.ascontiguousarray(arr)))
     device = device or _CPU
     tensors = [t.to(device) for t in tensors]
@@ -133,15 +138,7 @@ def _as_numpy(values: tuple, names: tuple[str, ...]) -> list[np.ndarray] | None:
     for value, name in zip(values, names, strict=True):
         if isinstance(value, torch.Tensor):
             return None
-        try:
-            arr = np.asarray(value)
-        except (TypeError, ValueError) as exc:
-            raise DataError(
-                f"geometry: {name} must be an array or tensor, got {type(value)}"
-            ) from exc
-        if arr.dtype == object or arr.dtype.kind not in "biuf":
-            raise DataError(f"geometry: {name} must be numeric, got dtype {arr.dtype}")
-        arrays.append(arr)
+        arrays.append(_numeric_array(value, name))
     dtypes = [_np_float_dtype(a) for a in arrays]
     dtype = dtypes[0] if all(d == dtypes[0] for d in dtypes) else np.result_type(*dtypes)
     return [a.astype(dtype, copy=False) for a in arrays]
