@@ -80,7 +80,8 @@ def loop_greedy(rows, cols, dist, shape, priority) -> np.ndarray:
 def count_nms_calls(frames: list[Boxes], poses: np.ndarray) -> tuple[int, float]:
     """How many steps of one ``temporal_consistency`` need an exact IoU for their NMS (both
     directions share the call), and their mean number of candidate pairs. The other steps are
-    settled by the tracker's exact upper bound (``oyster.tracking.greedy.overlap_candidates``)."""
+    settled by the tracker's exact upper bound
+    (``oyster.tracking.candidates.overlap_candidates``)."""
     import oyster.geometry as geometry
 
     sizes: list[int] = []

@@ -59,7 +59,7 @@ class Tracker(Protocol):
     ``track(frames_bev)`` takes per frame the ``(D_t, 5)`` BEV boxes ``[x, y, l, w, yaw]`` in one
     fixed log frame (metres, radians), and returns a result with per-frame ``consistency``
     (``(D_t,) float32``) and ``track_id`` (``(D_t,) int64``) lists, like
-    :class:`oyster.tracking.greedy.TrackingResult`.
+    :class:`oyster.tracking.types.TrackingResult`.
     """
 
     def track(self, frames_bev: Sequence[np.ndarray], *args: Any, **kwargs: Any) -> Any: ...

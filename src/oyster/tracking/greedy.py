@@ -29,67 +29,25 @@ are forecasts of an object no longer seen).
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from oyster.errors import ConfigError
 from oyster.registry import TRACKERS
+from oyster.tracking.candidates import DENSE_PAIRS as DENSE_PAIRS
+from oyster.tracking.candidates import _nms_keep, candidate_pairs_by_centre_distance
+from oyster.tracking.candidates import _pairs_within as _pairs_within
+from oyster.tracking.candidates import overlap_candidates as overlap_candidates
 from oyster.tracking.matching import SEPARABLE_MATCHERS, Matcher, get_matcher
+from oyster.tracking.types import TrackingResult, Tracklet
 
 TWO_PI = 2.0 * math.pi
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + math.pi) % TWO_PI - math.pi
-
-
-@dataclass(frozen=True)
-class Tracklet:
-    """One tracklet of one tracking direction, in time order (ascending frame index).
-
-    Attributes:
-        track_id: id, unique within its tracking pass.
-        frames: ``(L,) int64`` frame indices (positions in the log), ascending, consecutive.
-        detection: ``(L,) int64`` index of the matched detection in that frame, ``-1`` where the box
-            was extrapolated (a filled-in missed detection).
-        bev: ``(L, 5) float64`` ``x, y, l, w, yaw`` in the tracking frame (metres, radians).
-        confidence: ``(L,) float64`` tracklet confidence ``c`` after each step.
-        length: ``(L,) int64`` tracklet length ``n`` after each step.
-    """
-
-    track_id: int
-    frames: np.ndarray
-    detection: np.ndarray
-    bev: np.ndarray
-    confidence: np.ndarray
-    length: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    @property
-    def num_detections(self) -> int:
-        """How many of its steps are matched detections."""
-        return int(np.count_nonzero(self.detection >= 0))
-
-
-@dataclass(frozen=True)
-class TrackingResult:
-    """The output of one tracking pass over a log.
-
-    Attributes:
-        consistency: per frame, ``(D_t,) float32`` temporal consistency ``m_t`` of each detection.
-        track_id: per frame, ``(D_t,) int64`` id of the tracklet each detection joined or started.
-        tracklets: every tracklet, ordered by id.
-    """
-
-    consistency: list[np.ndarray]
-    track_id: list[np.ndarray]
-    tracklets: list[Tracklet]
 
 
 # Columns of the packed tracklet state, one row per live tracklet of any pass. Floats: its box at
@@ -104,9 +62,7 @@ _GRP, _FRAME, _DET, _ID, _LEN = 0, 1, 2, 3, 4
 _NI = 5
 _NREC_F, _NREC_I = 6, 5
 
-# Candidate searches over at most this many (a, b) pairs use the dense distance matrix (a dozen
-# numpy operations); larger ones the sweep along x (no K x D matrix).
-DENSE_PAIRS = 4096
+
 
 
 class OnlineTracker:
@@ -394,188 +350,6 @@ class _Lockstep:
                            _collect(rec_f[bounds[g]:bounds[g + 1]], rec_i[bounds[g]:bounds[g + 1]]))
             for g in range(len(self.seqs))
         ]
-
-
-def candidate_pairs_by_centre_distance(
-    a: np.ndarray, b: np.ndarray, radius: float,
-    groups_a: np.ndarray | None = None, groups_b: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairs of points of ``a`` ``(K, 2)`` and ``b`` ``(D, 2)`` within ``radius`` (metres).
-
-    ``dist = sqrt(dx² + dy²) <= radius``, computed the same way on both paths: a dense ``(K, D)``
-    distance matrix for at most :data:`DENSE_PAIRS` pairs, else a sweep along x (``b`` sorted by
-    x, each point of ``a`` gets the window ``|Δx| <= radius`` by binary search, and only the pairs
-    in those windows have their distance computed: O(K log D + pairs in the band)).
-
-    Args:
-        a, b: ``(K, 2)`` and ``(D, 2)`` float64 x, y.
-        radius: the gate, metres.
-        groups_a, groups_b: optional ``(K,)`` and ``(D,)`` int labels; only pairs with equal labels
-            are returned (independent problems searched at once).
-
-    Returns:
-        ``(rows, cols, dist)``: ``(P,) int64`` indices into ``a`` and ``b`` and ``(P,) float64``
-        distances, sorted by row.
-    """
-    k, d = len(a), len(b)
-    if k == 0 or d == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    if k * d <= DENSE_PAIRS:
-        dxy = a[:, None, :] - b[None, :, :]
-        dist = np.sqrt((dxy * dxy).sum(axis=2))
-        near = dist <= radius
-        if groups_a is not None:
-            near &= groups_a[:, None] == groups_b[None, :]
-        rows, cols = np.nonzero(near)
-        return rows, cols, dist[rows, cols]
-    return _sweep_pairs(a, b, radius, groups_a, groups_b)
-
-
-def _sweep_pairs(a: np.ndarray, b: np.ndarray, radius: float,
-                 groups_a: np.ndarray | None, groups_b: np.ndarray | None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`candidate_pairs_by_centre_distance` by a sweep along x.
-
-    With groups, the sweep key is x shifted by group × :func:`_group_shift`, so one sweep serves
-    every group and a window never reaches into another one. The window is slightly widened
-    against rounding in the shifted key, so it holds every pair of one group within ``radius``;
-    the exact distance test then decides.
-    """
-    k = len(a)
-    if groups_a is None:
-        key_a, key_b, win = a[:, 0], b[:, 0], radius
-    else:
-        shift = _group_shift(a[:, 0], b[:, 0], radius)
-        key_a, key_b = a[:, 0] + shift * groups_a, b[:, 0] + shift * groups_b
-        win = radius * (1.0 + 1e-9) + 1e-9
-    order = key_b.argsort(kind="stable")
-    kb = key_b[order]
-    lo = kb.searchsorted(key_a - win, side="left")
-    counts = kb.searchsorted(key_a + win, side="right") - lo
-    end = counts.cumsum()
-    rows = np.arange(k, dtype=np.int64).repeat(counts)
-    # sorted positions lo[r], lo[r] + 1, ... of each row's window, for all rows at once
-    cols = order[np.arange(int(end[-1]), dtype=np.int64) + (lo - end + counts).repeat(counts)]
-    d = a[rows] - b[cols]
-    dist = np.sqrt((d * d).sum(axis=1))
-    keep = dist <= radius  # windows never cross groups (see _group_shift)
-    return rows[keep], cols[keep], dist[keep]
-
-
-def _group_shift(xa: np.ndarray, xb: np.ndarray, radius: float) -> float:
-    """Shift of the sweep key per group, metres: beyond 2 max |x| + 4 radius, so that a window of
-    one group (``|Δkey| <= radius``, widened a little) never holds a point of another."""
-    return 2.0 * max(float(np.abs(xa).max()), float(np.abs(xb).max())) + 4.0 * radius + 1.0
-
-
-def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = None
-                       ) -> np.ndarray:
-    """``(P, 2)`` int64 pairs ``i < j`` of boxes whose BEV IoU *may* exceed ``iou``; all others
-    cannot.
-
-    A cheap, exact upper bound on the intersection area: box ``j`` lies inside its axis-aligned
-    bounding rectangle in box ``i``'s frame, so ``area(i ∩ j) <= area(i ∩ that rectangle)``, an
-    axis-aligned overlap; the bound is taken in both frames and the smaller used. Since IoU =
-    I / (A_i + A_j − I) grows with I, a pair whose bounded IoU is <= ``iou`` can be left out of NMS.
-    The bound is exact for boxes with the same heading (the common case: one lane, one tracklet).
-
-    Args:
-        bev: ``(N, 5)`` float64 boxes.
-        iou: the NMS threshold.
-        groups: optional ``(N,)`` int labels; only pairs within a group are returned.
-    """
-    n = len(bev)
-    if n < 2:
-        return np.zeros((0, 2), np.int64)
-    # boxes farther apart than the sum of their half-diagonals cannot intersect
-    i, j = _pairs_within(bev[:, :2], 0.5 * np.hypot(bev[:, 2], bev[:, 3]), groups)
-    if len(i) == 0:
-        return np.zeros((0, 2), np.int64)
-    # p, q: both orders of every pair at once, so the bound below runs once for both frames
-    m = len(i)
-    p, q = bev[np.concatenate((i, j))], bev[np.concatenate((j, i))]
-    # q's centre and axis-aligned half extents in p's frame, overlap with p's rectangle
-    c, s = np.cos(p[:, 4]), np.sin(p[:, 4])
-    dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
-    u, v = c * dx + s * dy, c * dy - s * dx
-    phi = q[:, 4] - p[:, 4]
-    cp, sp = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-    eu = 0.5 * (cp * q[:, 2] + sp * q[:, 3])
-    ev = 0.5 * (sp * q[:, 2] + cp * q[:, 3])
-    hl, hw = 0.5 * p[:, 2], 0.5 * p[:, 3]
-    ou = np.minimum(hl, u + eu) - np.maximum(-hl, u - eu)
-    ov = np.minimum(hw, v + ev) - np.maximum(-hw, v - ev)
-    bound = np.maximum(ou, 0.0) * np.maximum(ov, 0.0)
-    inter = np.minimum(bound[:m], bound[m:])
-    union = p[:m, 2] * p[:m, 3] + q[:m, 2] * q[:m, 3] - inter
-    # a small relative margin so float rounding in the bound never drops a pair at the threshold
-    maybe = inter > iou * union * (1.0 - 1e-9) - 1e-12
-    return np.stack([i[maybe], j[maybe]], axis=1)
-
-
-@functools.lru_cache(maxsize=128)
-def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    i, j = np.triu_indices(n, 1)
-    i, j = i.astype(np.int64), j.astype(np.int64)
-    i.flags.writeable = j.flags.writeable = False  # shared between calls
-    return i, j
-
-
-def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs ``i < j`` of points ``(N, 2)`` closer than ``reach[i] + reach[j]`` (and in one group).
-
-    All pairs for a few points, else a sweep along x (window ``2 max(reach)``) that looks only
-    forward in x order (each pair once). A conservative filter: pairs at the limit are kept
-    whatever the rounding (squared distances, a relative 1e-12).
-    """
-    n = len(xy)
-    dense = n * (n - 1) // 2 <= DENSE_PAIRS // 2
-    if dense:
-        i, j = _upper_pairs(n)
-    else:
-        radius = 2.0 * float(reach.max())
-        if groups is None:
-            key, win = xy[:, 0], radius
-        else:  # one sweep for every group, as in _sweep_pairs
-            key = xy[:, 0] + _group_shift(xy[:, 0], xy[:, 0], radius) * groups
-            win = radius * (1.0 + 1e-9) + 1e-9
-        order = key.argsort(kind="stable")
-        ks = key[order]
-        start = np.arange(1, n + 1)
-        counts = ks.searchsorted(ks + win, side="right") - start
-        end = counts.cumsum()
-        # window of sorted position r: r + 1, ..., r + counts[r]
-        a = order[np.arange(n, dtype=np.int64).repeat(counts)]
-        b = order[np.arange(int(end[-1]), dtype=np.int64) + (start - end + counts).repeat(counts)]
-        i, j = np.minimum(a, b), np.maximum(a, b)
-    d = xy[i] - xy[j]
-    limit = reach[i] + reach[j]
-    keep = (d * d).sum(axis=1) < limit * limit * (1.0 + 1e-12)
-    if groups is not None and dense:  # (sweep windows never cross groups)
-        keep &= groups[i] == groups[j]
-    return i[keep], j[keep]
-
-
-def _nms_keep(bev: np.ndarray, scores: np.ndarray, iou: float, groups: np.ndarray | None
-              ) -> np.ndarray | None:
-    """Indices of the boxes kept by rotated NMS at ``iou``, run within each group independently.
-
-    Only boxes in a pair whose IoU may exceed ``iou`` (:func:`overlap_candidates`, pairs within a
-    group) can be suppressed or suppress: their exact IoU comes from one
-    :func:`oyster.geometry.bev_iou_paired` call and :func:`oyster.geometry.nms.nms_over_pairs`
-    walks the score order, which gives what :func:`oyster.geometry.rotated_nms` would give on all
-    of them (groups never interact: they share no pair). ``groups``: ``(N,)`` group of each box
-    (None: one group). Returns None when every box is kept (no candidate pair).
-    """
-    pairs = overlap_candidates(bev, iou, groups)
-    if len(pairs) == 0:
-        return None
-    from oyster.geometry import bev_iou_paired
-    from oyster.geometry.nms import nms_over_pairs
-
-    pair_iou = bev_iou_paired(bev[pairs[:, 0]], bev[pairs[:, 1]])
-    return nms_over_pairs(scores, pairs, pair_iou, iou).nonzero()[0]
 
 
 def _collect(rec_f: np.ndarray, rec_i: np.ndarray) -> list[Tracklet]:

@@ -1,9 +1,10 @@
 """Assignment of detections to tracklet forecasts: greedy (the paper's) and Hungarian (scipy).
 
 The tracker finds the candidate pairs of one frame, (tracklet, detection) whose centroid distance is
-within the gate (5.0 m), with :func:`oyster.tracking.greedy.candidate_pairs_by_centre_distance` (a
-dense distance matrix for a few boxes, a sweep along x for many, so a large frame costs O(pairs)
-rather than O(K·D)). A matcher is a function ``(rows, cols, dist, shape, priority) -> (K,) int64``:
+within the gate (5.0 m), with
+:func:`oyster.tracking.candidates.candidate_pairs_by_centre_distance` (a dense distance matrix for
+a few boxes, a sweep along x for many, so a large frame costs O(pairs) rather than O(K·D)). A
+matcher is a function ``(rows, cols, dist, shape, priority) -> (K,) int64``:
 
 * ``rows``, ``cols``: ``(P,) int64`` tracklet and detection index of each candidate pair;
 * ``dist``: ``(P,) float64`` their centroid distance, metres (every pair is within the gate);
