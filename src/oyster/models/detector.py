@@ -229,6 +229,26 @@ class DetectorModule(L.LightningModule):
         }
         return losses, targets
 
+    def teardown(self, stage: str) -> None:
+        """In a worker started by a spawn/fork launcher (``strategy="ddp_spawn"``), destroy the
+        process group: the worker exits right after this last hook, and gloo's threads still
+        running at interpreter shutdown made a finished stage abort with SIGABRT ("terminate
+        called without an active exception"; seen in CI). Other launchers keep the group (the
+        ``oyster`` commands close it when the process ends)."""
+        trainer = self._trainer
+        try:
+            from lightning.pytorch.strategies.launchers.multiprocessing import (
+                _MultiProcessingLauncher,
+            )
+        except ImportError:  # pragma: no cover - another Lightning layout
+            return
+        launcher = getattr(getattr(trainer, "strategy", None), "launcher", None)
+        if isinstance(launcher, _MultiProcessingLauncher):
+            import torch.distributed as dist
+
+            if dist.is_available() and dist.is_initialized():
+                dist.destroy_process_group()
+
     def on_fit_start(self) -> None:
         # Lightning has converted the BatchNorms by now (trainer.sync_batchnorm under DDP);
         # PyTorch's SyncBatchNorm refuses CPU tensors with a message that names neither.
