@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from oyster.errors import DataError
+from oyster.geometry.pairs import upper_pairs
 
 Array = np.ndarray | torch.Tensor
 
@@ -264,16 +265,8 @@ def _torch_argsort_desc(x: torch.Tensor) -> torch.Tensor:
     return torch.sort(-x, stable=True).indices
 
 
-@functools.lru_cache(maxsize=64)
-def _np_triu_pairs_cached(k: int) -> tuple[np.ndarray, np.ndarray]:
-    i, j = np.triu_indices(k, 1)
-    i, j = i.astype(np.int64), j.astype(np.int64)
-    i.flags.writeable = j.flags.writeable = False  # shared between calls
-    return i, j
-
-
 def _np_triu_pairs(k: int, like: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return _np_triu_pairs_cached(int(k))
+    return upper_pairs(int(k))
 
 
 def _torch_triu_pairs(k: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

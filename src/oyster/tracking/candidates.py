@@ -9,9 +9,9 @@ computation for a few boxes and a sweep along x for many; with group labels, ind
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
+
+from oyster.geometry.pairs import upper_pairs
 
 # Candidate searches over at most this many (a, b) pairs use the dense distance matrix (a dozen
 # numpy operations); larger ones the sweep along x (no K x D matrix).
@@ -135,14 +135,6 @@ def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = 
     return np.stack([i[maybe], j[maybe]], axis=1)
 
 
-@functools.lru_cache(maxsize=128)
-def _upper_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    i, j = np.triu_indices(n, 1)
-    i, j = i.astype(np.int64), j.astype(np.int64)
-    i.flags.writeable = j.flags.writeable = False  # shared between calls
-    return i, j
-
-
 def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs ``i < j`` of points ``(N, 2)`` closer than ``reach[i] + reach[j]`` (and in one group).
@@ -154,7 +146,7 @@ def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
     n = len(xy)
     dense = n * (n - 1) // 2 <= DENSE_PAIRS // 2
     if dense:
-        i, j = _upper_pairs(n)
+        i, j = upper_pairs(n)
     else:
         radius = 2.0 * float(reach.max())
         if groups is None:
