@@ -204,10 +204,15 @@ class _FakeLoop:
     that depend on the run seed) unless its state says it is complete; may fail once."""
 
     calls: list[tuple[str, str, str]] = []
+    donors: list[tuple[str, list[str]]] = []
     fail_at: tuple[str, str] | None = None
 
-    def __init__(self, cfg, run_dir, force_new_round=False):
+    def __init__(self, cfg, run_dir, force_new_round=False, cache_dir=None, seed_labels_from=()):
         self.cfg, self.run_dir = cfg, Path(run_dir)
+        self.cache_dir = Path(cache_dir)
+        _FakeLoop.donors.append((f"{self.run_dir.parent.name}/{self.run_dir.name}",
+                                 [f"{Path(p).parent.name}/{Path(p).name}"
+                                  for p in seed_labels_from]))
 
     def process_rank(self):
         return types.SimpleNamespace(is_zero=True)
@@ -237,7 +242,7 @@ class _FakeLoop:
 def fake_loop(monkeypatch):
     import oyster.selftrain.loop
 
-    _FakeLoop.calls, _FakeLoop.fail_at = [], None
+    _FakeLoop.calls, _FakeLoop.fail_at, _FakeLoop.donors = [], None, []
     monkeypatch.setattr(oyster.selftrain.loop, "SelfTrainingLoop", _FakeLoop)
     return _FakeLoop
 
@@ -255,7 +260,13 @@ def test_run_suite_with_seeds_sets_the_run_seed_only_and_resumes_a_killed_invoca
     assert fake_loop.calls == [("work", "seed_0", "dbscan_st"), ("work", "seed_1", "dbscan_st")]
     assert not (tmp_path / "comparison.md").exists()
     fake_loop.calls.clear()
+    fake_loop.donors.clear()
     table = run_suite("baselines", cfg, tmp_path, only=only[:2], seeds=[0, 1, 2])
+    # Each run may take its seed labels from the suite's earlier runs (the loop checks that the
+    # labeler and data are the same).
+    assert fake_loop.donors == [("seed_0/dbscan_st", []),
+                                ("seed_1/dbscan_st", ["seed_0/dbscan_st"]),
+                                ("seed_2/dbscan_st", ["seed_0/dbscan_st", "seed_1/dbscan_st"])]
     # The rerun finds seed 0 complete and goes on with seed 1, then 2.
     assert fake_loop.calls == [("complete", "seed_0", "dbscan_st"), ("work", "seed_1", "dbscan_st"),
                                ("work", "seed_2", "dbscan_st")]

@@ -195,3 +195,64 @@ def test_pp_score_config_errors():
         LABELERS.build("pp_score", keep="mobile")
     with pytest.raises(ConfigError, match="persistence_percentile"):
         LABELERS.build("pp_score", persistence_percentile=120)
+
+
+class _CountingLog(_Log):
+    """A _Log that counts the frames read."""
+
+    def __init__(self, frames: list[Frame]) -> None:
+        super().__init__(frames)
+        self.reads: list[int] = []
+
+    def frame(self, log_id: str, index: int) -> Frame:
+        self.reads.append(index)
+        return super().frame(log_id, index)
+
+
+def test_score_cache_round_trip_length_check_and_keys(tmp_path):
+    from oyster.labelers.score_cache import ScoreCache
+
+    cache = ScoreCache(tmp_path, context={"source": {"name": "toy"}})
+    params = {"window": 5, "radius": 0.5}
+    assert cache.load(params, "log", 3, 4) is None
+    scores = np.array([0.0, 0.25, 1.0 / 3.0, 1.0])
+    cache.save(params, "log", 3, scores)
+    got = cache.load(params, "log", 3, 4)
+    np.testing.assert_array_equal(got, scores.astype(np.float32))
+    assert got.dtype == np.float64
+    assert cache.load(params, "log", 3, 5) is None  # other points: not these scores
+    assert cache.load({**params, "radius": 0.6}, "log", 3, 4) is None  # other parameters
+    other = ScoreCache(tmp_path, context={"source": {"name": "other"}})
+    assert other.load(params, "log", 3, 4) is None  # other data
+    calls = []
+    out = cache.get_or_compute(params, "log", 4, 2, lambda: calls.append(1) or np.ones(2))
+    assert calls == [1] and out.tolist() == [1.0, 1.0]
+    cache.get_or_compute(params, "log", 4, 2, lambda: calls.append(1) or np.ones(2))
+    assert calls == [1]  # the second time from disk
+    assert (cache.folder(params) / "key.json").is_file()
+    assert not list(tmp_path.rglob(".*.tmp"))  # atomic writes leave no temporary file
+
+
+def test_score_cache_changes_no_label_and_spares_the_filter_its_window(tmp_path):
+    from oyster.labelers.persistence import persistence_filter
+    from oyster.labelers.score_cache import ScoreCache
+
+    frames, moving_xy = _moving_scene()
+    plain = LABELERS.build("pp_score").label_log(_Log(frames), "toy")
+    cache = ScoreCache(tmp_path)
+    cached = LABELERS.build("pp_score", score_cache=cache)
+    assert cached.label_log(_Log(frames), "toy") == plain  # cold cache
+    assert len(list(cache.folder(cached.score_params()).glob("toy/*.npy"))) == len(frames)
+    assert cached.label_log(_Log(frames), "toy") == plain  # warm cache
+    # The filter with a warm cache reads only the frames it filters, not their windows, and
+    # keeps the same boxes as without a cache.
+    t = 5
+    boxes = [Boxes.from_bev(np.array([[STATIC_XY[0], STATIC_XY[1], 4.6, 2.0, 0.2],
+                                      [moving_xy[t][0], moving_xy[t][1], 1.3, 1.1, 0.0]]))]
+    log = _CountingLog(frames)
+    warm = persistence_filter(log, "toy", np.array([t]), boxes, {}, score_cache=cache)
+    assert log.reads == [t]
+    cold_log = _CountingLog(frames)
+    cold = persistence_filter(cold_log, "toy", np.array([t]), boxes, {})
+    assert sorted(cold_log.reads) == [1, 2, 3, 4, 5]
+    assert warm[0] == cold[0] and len(warm[0]) == 1

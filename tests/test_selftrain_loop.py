@@ -163,3 +163,33 @@ def test_experiments_command_writes_the_comparison_table(tmp_path):
     state = json.loads((out / "dbscan_st" / "state.json").read_text())
     assert state["config"]["selftrain"]["rounds"] == 0
     assert state["config"]["selftrain"]["tracking"] is False
+
+
+def test_seed_labels_are_copied_from_a_run_with_the_same_labeler_and_data(reference, tmp_path,
+                                                                             capsys):
+    from oyster.config import load_config
+    from oyster.selftrain.loop import SelfTrainingLoop, seed_inputs
+
+    cfg = load_config(SMOKE)
+    cfg["seed_everything"] = 7  # another run seed: the seed labels do not depend on it
+    loop = SelfTrainingLoop(cfg, tmp_path / "b", settings={"rounds": 0},
+                            seed_labels_from=[tmp_path / "nothing", reference])
+    outputs = [loop.run_dir.labels(0), loop.run_dir.round_dir(0) / "seed_val"]
+    assert loop.seed_label_donor(outputs) == reference
+    loop.seed_step()
+    assert "the seed labels of" in capsys.readouterr().out
+    for out in outputs:
+        theirs = reference / out.relative_to(loop.run_dir.root)
+        names = sorted(p.name for p in theirs.iterdir())
+        assert names and names == sorted(p.name for p in out.iterdir())
+        for name in names:
+            assert (out / name).read_bytes() == (theirs / name).read_bytes()
+    # Another labeler parameter, or other data: no donor.
+    other = SelfTrainingLoop(cfg, tmp_path / "c", seed_labels_from=[reference],
+                             settings={"labeler_params": {"eps": 0.5}})
+    assert other.seed_label_donor(outputs) is None
+    assert seed_inputs(other.config) != seed_inputs(loop.config)
+    cfg2 = load_config(SMOKE)
+    cfg2["data"]["init_args"]["source"]["options"]["seed"] = 1
+    assert SelfTrainingLoop(cfg2, tmp_path / "d", seed_labels_from=[reference]
+                            ).seed_label_donor(outputs) is None

@@ -19,12 +19,14 @@ from tqdm import tqdm
 
 from oyster.geometry import points_in_boxes
 from oyster.labelers.pp_score import PPScoreLabeler
+from oyster.labelers.score_cache import ScoreCache
 from oyster.structures import Boxes
 
 
 def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list[Boxes],
                        labeler_params: Mapping[str, Any],
-                       threshold: float | None = None) -> list[Boxes]:
+                       threshold: float | None = None,
+                       score_cache: ScoreCache | None = None) -> list[Boxes]:
     """MODEST's filter: drop boxes whose points are persistent.
 
     A box is persistent when the ``persistence_percentile``-th percentile (20) of the PP scores of
@@ -39,12 +41,17 @@ def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list
         boxes: the pseudo-labels, one ``Boxes`` per entry of ``frames``.
         labeler_params: ``pp_score`` constructor arguments (others are ignored).
         threshold: persistence cut in [0, 1]; None = the labeler's ``max_cluster_score``.
+        score_cache: where the PP scores are kept (:mod:`oyster.labelers.score_cache`): a frame
+            scored before (by the seed labeler or an earlier round) is not scored again, and its
+            window's frames are not read. None = the one in ``labeler_params``, if any.
 
     Returns:
         one ``Boxes`` per frame, the kept subset of ``boxes`` in their order.
     """
     accepted = inspect.signature(PPScoreLabeler).parameters
     pp = PPScoreLabeler(**{k: v for k, v in labeler_params.items() if k in accepted})
+    if score_cache is not None:
+        pp.score_cache = score_cache
     cut = pp.max_cluster_score if threshold is None else float(threshold)
     n = source.num_frames(log_id)
     cache: dict[int, tuple[np.ndarray, Any, np.ndarray]] = {}
@@ -65,8 +72,8 @@ def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list
             continue
         window = pp.window_indices(int(i), list(range(n)))
         pts, _, pose = prepared(int(i))
-        context = [prepared(j) for j in window if j != i]
-        scores = pp.scores(pts, pose, context) if context else np.zeros(len(pts))
+        scores = pp.frame_scores(log_id, int(i), pts, pose,
+                                 lambda: [prepared(j) for j in window if j != i])
         inside = points_in_boxes(pts[:, :2], b.bev)  # (M, B) bool (oyster.geometry)
         counts = inside.sum(axis=0)
         # Percentile of each box's point scores: NaN outside the box, nanpercentile per column.

@@ -36,8 +36,9 @@ on 5 frames.
 from __future__ import annotations
 
 import math
+import os
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -51,6 +52,7 @@ from oyster.labelers.boxes import boxes_from_clusters, empty_boxes
 from oyster.labelers.boxfit import CRITERIA
 from oyster.labelers.cluster import graph_dbscan
 from oyster.labelers.ground import GroundFit, fit_ground
+from oyster.labelers.score_cache import ScoreCache
 from oyster.registry import LABELERS
 from oyster.structures import FULL_RANGE, Boxes, Frame, Region
 
@@ -113,6 +115,10 @@ class PPScoreLabeler:
         ground: other keyword arguments of :func:`oyster.labelers.ground.fit_ground` (paper
             defaults).
         criterion, heading_step_deg, min_area, max_size: box fitting and filters, as ``dbscan``.
+        score_cache: a :class:`oyster.labelers.score_cache.ScoreCache` (or its folder) where each
+            frame's PP scores are kept, keyed by :meth:`score_params`; None = none. Used when
+            the frame's log and index are known (:meth:`label_log`, ``__call__``, the
+            persistence filter). ``oyster selftrain`` gives its runs one.
     """
 
     def __init__(
@@ -134,6 +140,7 @@ class PPScoreLabeler:
         heading_step_deg: float = 1.0,
         min_area: float = 0.4,
         max_size: float = 15.0,
+        score_cache: ScoreCache | str | os.PathLike[str] | None = None,
     ) -> None:
         if window < 2:
             raise ConfigError(f"pp_score labeler: window must be >= 2 frames, got {window}")
@@ -157,6 +164,13 @@ class PPScoreLabeler:
         self.criterion = criterion
         self.heading_step = math.radians(heading_step_deg)
         self.min_area, self.max_size = float(min_area), float(max_size)
+        self.score_cache = (score_cache if score_cache is None or isinstance(score_cache, ScoreCache)
+                            else ScoreCache(score_cache))
+
+    def score_params(self) -> dict[str, Any]:
+        """What a frame's PP scores depend on besides the data (the score cache's key)."""
+        return {"window": self.window, "radius": self.radius, "max_count": self.max_count,
+                "region": list(self.region.as_tuple()), "ground": self.ground_kwargs}
 
     def __repr__(self) -> str:
         return (f"PPScoreLabeler(window={self.window}, radius={self.radius}, k={self.k}, "
@@ -192,7 +206,26 @@ class PPScoreLabeler:
         prepared = {i: self.non_ground(by_index[i]) + (by_index[i].pose,)
                     for i in chosen if i != frame.index}
         cur = self.non_ground(frame) + (frame.pose,)
+        # No score cache here: the caller chooses the context frames, so the window may not be
+        # the log's.
         return self._label(frame, cur, [prepared[i] for i in chosen if i != frame.index])
+
+    def frame_scores(
+        self, log_id: str, index: int, points: np.ndarray, pose: np.ndarray,
+        context: Callable[[], Sequence[tuple[np.ndarray, Any, np.ndarray]]],
+    ) -> np.ndarray:
+        """PP scores ``(M,) float64`` of frame ``index`` of ``log_id`` (its non-ground
+        ``points``, ``pose``), from the score cache when it has them; else computed with
+        ``context()`` (the window's other frames, as in :meth:`scores`; called only then) and
+        cached. Zeros without context frames."""
+        def compute() -> np.ndarray:
+            ctx = context()
+            return self.scores(points, pose, ctx) if ctx else np.zeros(len(points))
+
+        if self.score_cache is None:
+            return compute()
+        return self.score_cache.get_or_compute(self.score_params(), log_id, index, len(points),
+                                               compute)
 
     def label_log(self, source: Any, log_id: str, progress: bool = False) -> list[Boxes]:
         """Boxes of every frame of ``log_id`` in ``source`` (a :class:`oyster.data.sources.Source`),
@@ -215,7 +248,7 @@ class PPScoreLabeler:
             chosen = self.window_indices(i, all_idx)
             ctx = [get(j)[:3] for j in chosen if j != i]
             pts, fit, pose, frame = get(i)
-            out.append(self._label(frame, (pts, fit, pose), ctx))
+            out.append(self._label(frame, (pts, fit, pose), ctx, key=(log_id, i)))
         return out
 
     # Older private names (kept for callers written against them).
@@ -243,7 +276,8 @@ class PPScoreLabeler:
         for t, (pts, _, other_pose) in enumerate(context, start=1):
             rel = ego_from_world @ other_pose
             counts[:, t] = self._count(pts @ rel[:3, :3].T + rel[:3, 3], points)
-        return pp_scores(counts)
+        # float32-rounded: what the score cache stores, so cached and fresh scores are equal.
+        return pp_scores(counts).astype(np.float32).astype(np.float64)
 
     def _count(self, cloud: np.ndarray, queries: np.ndarray) -> np.ndarray:
         """Points of ``cloud`` within ``radius`` of each query, capped at ``max_count``.
@@ -262,12 +296,14 @@ class PPScoreLabeler:
     def cluster_window(
         self, current: tuple[np.ndarray, Any, np.ndarray],
         context: Sequence[tuple[np.ndarray, Any, np.ndarray]],
+        key: tuple[str, int] | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The score-graph clusters of the current frame, before any persistence or box filter.
 
         Args:
             current: the current frame's ``(non-ground points (M, 3), ground fit, pose)``.
             context: the window's other frames, the same triples (:meth:`non_ground` + pose).
+            key: the current frame's ``(log_id, index)``, for the score cache; None = no cache.
 
         Returns:
             ``(scores (M,) float64, labels (M,) int64, persistent (K,) bool)``: the PP scores,
@@ -278,7 +314,10 @@ class PPScoreLabeler:
         m = len(pts)
         if m < self.min_samples or not context:
             return np.zeros(m), np.full(m, -1, np.int64), np.zeros(0, bool)
-        score = self.scores(pts, current[2], context)
+        if key is None:
+            score = self.scores(pts, current[2], context)
+        else:
+            score = self.frame_scores(key[0], key[1], pts, current[2], lambda: context)
         # k-NN graph (k nearest within neighbour_radius, self excluded), L1 score weights.
         k = min(self.k + 1, m)
         tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
@@ -294,9 +333,10 @@ class PPScoreLabeler:
         return score, labels, persistent
 
     def _label(self, frame: Frame, current: tuple[np.ndarray, GroundFit, np.ndarray],
-               context: Sequence[tuple[np.ndarray, Any, np.ndarray]]) -> Boxes:
+               context: Sequence[tuple[np.ndarray, Any, np.ndarray]],
+               key: tuple[str, int] | None = None) -> Boxes:
         pts, fit, _ = current
-        _, labels, persistent = self.cluster_window(current, context)
+        _, labels, persistent = self.cluster_window(current, context, key)
         if not len(persistent):
             return empty_boxes()
         if self.keep == "ephemeral":

@@ -123,6 +123,7 @@ def run_suite(
     base = base_settings.to_dict()
     runs, rows = plan(suite, only, base_settings.rounds)
     lead = True
+    earlier: list[Path] = []  # runs of this call: donors of seed labels (same labeler, data)
     for seed in seeds if seeds is not None else [None]:
         where = out if seed is None else seed_dir(out, seed)
         for run in runs:
@@ -132,7 +133,11 @@ def run_suite(
                 # labeler's parameters) stays the same, the training varies.
                 cfg["seed_everything"] = seed
             cfg["selftrain"] = {**base, **run.settings}
-            loop = SelfTrainingLoop(cfg, where / run.name, force_new_round=force_new_round)
+            # One cache for the suite (PP scores do not depend on the run), and the seed labels
+            # of an earlier run with the same labeler and data copied, not computed again.
+            loop = SelfTrainingLoop(cfg, where / run.name, force_new_round=force_new_round,
+                                    cache_dir=out / "cache", seed_labels_from=list(earlier))
+            earlier.append(where / run.name)
             lead = loop.process_rank().is_zero
             if lead:
                 at = "" if seed is None else f"seed {seed}, "

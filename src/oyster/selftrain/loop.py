@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import os
+import shutil
 import signal
 import sys
 import time
@@ -63,6 +64,20 @@ KILL_ENV = "OYSTER_SELFTRAIN_KILL_AT"
 Hook = Callable[[str], None]
 
 
+def seed_inputs(config: Mapping[str, Any]) -> dict[str, Any]:
+    """What a run's seed labels depend on, from its full config: the data source (less its frame
+    cache folder, which changes no frame), the splits, the labeler and its parameters. The run
+    seed is not among them: every seed labeler is deterministic on its own parameters."""
+    data = dict(get_path(config, "data.init_args") or {})
+    source = copy.deepcopy(data.get("source"))
+    if isinstance(source, dict) and isinstance(source.get("options"), dict):
+        source["options"].pop("cache_dir", None)
+    section = dict(config.get("selftrain") or {})
+    return {"source": source, "splits": data.get("splits"),
+            "train_split": data.get("train_split"), "val_split": data.get("val_split"),
+            "labeler": section.get("labeler"), "labeler_params": section.get("labeler_params")}
+
+
 # -- the loop ---------------------------------------------------------------------------------
 class SelfTrainingLoop:
     """Self-training over one run directory; :meth:`run` does (or resumes) every step.
@@ -78,6 +93,14 @@ class SelfTrainingLoop:
             once that point is durable; tests raise from it to simulate a crash.
         overrides: ``oyster fit``-style options on top of the config (``["--selftrain.q", "4",
             "--trainer.devices", "2"]``), checked by the same parser.
+        cache_dir: where results that change no number are kept between steps and runs (the
+            PP scores of :mod:`oyster.labelers.score_cache`); default ``run_dir/cache``.
+            ``oyster experiments`` gives every run of a suite the same one.
+        seed_labels_from: other run directories (or one) whose seed labels to copy instead of
+            labelling again: the first whose ``round_0/seed`` is complete and that labelled the
+            same data with the same labeler and parameters (:func:`seed_inputs`); none such:
+            this run labels. ``oyster experiments`` passes the suite's earlier runs: seed labels
+            do not depend on the run seed, and the ablation's runs share one labeler.
     """
 
     def __init__(
@@ -88,6 +111,8 @@ class SelfTrainingLoop:
         force_new_round: bool = False,
         hook: Hook | None = None,
         overrides: Sequence[str] = (),
+        cache_dir: str | os.PathLike[str] | None = None,
+        seed_labels_from: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] = (),
     ) -> None:
         base = copy.deepcopy(dict(config))
         if settings is not None:
@@ -105,6 +130,10 @@ class SelfTrainingLoop:
         self.run_dir = RunDir(run_dir)
         self.force_new_round = force_new_round
         self.hook = hook
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else self.run_dir.root / "cache"
+        self.seed_labels_from = ([Path(seed_labels_from)]
+                                 if isinstance(seed_labels_from, (str, os.PathLike))
+                                 else [Path(p) for p in seed_labels_from])
         self.seed = int(self.fit_config["seed_everything"])
         self._source: Any = None
         self._gt: Any = None
@@ -332,15 +361,53 @@ class SelfTrainingLoop:
         from oyster.registry import LABELERS
 
         s = self.settings
-        labeler = LABELERS.build(s.labeler, **s.labeler_params)
         rd = self.run_dir
-        for split, final in ((self.train_split, rd.labels(0)),
-                             (self.val_split, rd.round_dir(0) / "seed_val")):
-            logs = self.split_logs(split)
-            if not logs:
-                continue
+        outputs = [(split, final) for split, final in (
+            (self.train_split, rd.labels(0)), (self.val_split, rd.round_dir(0) / "seed_val"))
+            if self.split_logs(split)]
+        donor = self.seed_label_donor([final for _, final in outputs])
+        if donor is not None:
+            print(f"oyster selftrain: round_0/seed: the seed labels of {str(donor)!r} (same "
+                  "data, labeler and parameters)")
+            for _, final in outputs:
+                with rd.staged(0, final) as tmp:
+                    shutil.copytree(donor / final.relative_to(rd.root), tmp, dirs_exist_ok=True)
+            return
+        labeler = LABELERS.build(s.labeler, **s.labeler_params)
+        if getattr(labeler, "score_cache", False) is None:  # pp_score: keep the scores
+            labeler.score_cache = self.score_cache()
+        for split, final in outputs:
             with rd.staged(0, final) as tmp:
-                steps.seed_labels(labeler, self.source, logs, tmp, name=s.labeler)
+                steps.seed_labels(labeler, self.source, self.split_logs(split), tmp,
+                                  name=s.labeler)
+
+    def score_cache(self) -> Any:
+        """The run's PP-score cache (:class:`oyster.labelers.score_cache.ScoreCache`) under
+        ``cache_dir``, keyed by the data source's config too."""
+        from oyster.labelers.score_cache import ScoreCache
+
+        return ScoreCache(self.cache_dir / "pp_scores",
+                          context={"source": seed_inputs(self.config)["source"]})
+
+    def seed_label_donor(self, outputs: Sequence[Path]) -> Path | None:
+        """The first of ``seed_labels_from`` that can give this run its seed labels: its
+        ``round_0/seed`` is complete, the stores ``outputs`` (paths in this run) exist there,
+        and its :func:`seed_inputs` equal this run's. None when none can."""
+        mine = seed_inputs(self.config)
+        for other in self.seed_labels_from:
+            if other.resolve() == self.run_dir.root.resolve():
+                continue
+            donor = RunDir(other)
+            try:
+                if not donor.exists or not donor.done(str(StepName(0, "seed"))):
+                    continue
+                theirs = donor.load().get("config") or {}
+            except (OSError, ValueError, DataError):
+                continue
+            if (seed_inputs(theirs) == mine
+                    and all((other / p.relative_to(self.run_dir.root)).is_dir() for p in outputs)):
+                return other
+        return None
 
     def refine_options(self, k: int) -> steps.RefineOptions:
         """What round ``k``'s refine step does, from the settings and the schedule."""
@@ -348,6 +415,7 @@ class SelfTrainingLoop:
         return steps.RefineOptions(
             canonical=s.canonical_boxes, persistence=s.persistence_filter and k >= 1,
             labeler_params=dict(s.labeler_params), persistence_threshold=s.persistence_threshold,
+            score_cache=self.score_cache() if s.persistence_filter and k >= 1 else None,
             tracking=s.tracking, tracker=s.tracker, tracker_params=dict(s.tracker_params),
             fill_missed=s.fill_missed,
             short_filter=s.short_filter, long_refine=s.refine_long(k), q=s.q,

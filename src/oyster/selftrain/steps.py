@@ -121,6 +121,8 @@ class RefineOptions:
         canonical: first give every box ``l >= w`` (:meth:`oyster.Boxes.canonical`).
         persistence: MODEST's persistence filter (:func:`oyster.labelers.persistence
             .persistence_filter`) with ``labeler_params`` and ``persistence_threshold``.
+        score_cache: the filter's PP-score cache (:class:`oyster.labelers.score_cache
+            .ScoreCache`, shared with the seed labeler); None = none. Changes no number.
         tracking: track both ways (``tracker`` and its ``tracker_params``, a ``TRACKERS`` name)
             and fill ``track_id`` / ``consistency``; False leaves the boxes untracked.
         fill_missed: with tracking, add the boxes the forward tracklets extrapolated where a
@@ -136,6 +138,7 @@ class RefineOptions:
     persistence: bool = False
     labeler_params: Mapping[str, Any] = field(default_factory=dict)
     persistence_threshold: float | None = None
+    score_cache: Any = None
     tracking: bool = True
     tracker: str = "greedy"
     tracker_params: Mapping[str, Any] = field(default_factory=dict)
@@ -226,7 +229,7 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
         from oyster.labelers.persistence import persistence_filter
 
         boxes = persistence_filter(source, log_id, frames, boxes, options.labeler_params,
-                                   options.persistence_threshold)
+                                   options.persistence_threshold, options.score_cache)
     tracks = None
     if options.tracking:
         tracks = track_log(boxes, poses, options.tracker, log_id=log_id,
