@@ -34,6 +34,35 @@ def test_lstsq_plane_exact():
     np.testing.assert_allclose(lstsq_plane(pts), [0.5, -0.25, 1.0], atol=1e-12)
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_lstsq_plane_matches_numpy_lstsq(seed):
+    # Far from the origin and noisy: the centred normal equations against an SVD solve.
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform([40.0, -40.0], [80.0, 40.0], (rng.integers(3, 3000), 2))
+    z = xy @ rng.normal(0, 0.05, 2) + rng.normal(0, 2) + rng.normal(0, 0.1, len(xy))
+    pts = np.column_stack([xy, z])
+    ref = np.linalg.lstsq(np.column_stack([xy, np.ones(len(xy))]), z, rcond=None)[0]
+    np.testing.assert_allclose(lstsq_plane(pts), ref, rtol=1e-9, atol=1e-9)
+
+
+def test_lstsq_plane_degenerate_inputs_fall_back_to_the_minimum_norm_solution():
+    line = np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 2.0], [2.0, 2.0, 3.0]])  # collinear in x-y
+    ref = np.linalg.lstsq(np.column_stack([line[:, :2], np.ones(3)]), line[:, 2], rcond=None)[0]
+    np.testing.assert_allclose(lstsq_plane(line), ref, atol=1e-12)
+    same = np.tile([[3.0, 4.0, 5.0]], (4, 1))  # one point, four times
+    assert np.all(np.isfinite(lstsq_plane(same)))
+    np.testing.assert_allclose(plane_height(lstsq_plane(same), same[:1]), [5.0], atol=1e-12)
+
+
+def test_ransac_ties_on_the_inlier_count_go_to_the_smaller_residual_sum():
+    # Two hypotheses can only tie on the count; a dense exact plane plus noise-free points
+    # makes every hypothesis through 3 plane points perfect: the plane itself is returned.
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-10, 10, (500, 2))
+    pts = np.column_stack([xy, 0.1 * xy[:, 0] - 0.2 * xy[:, 1] + 1.0])
+    np.testing.assert_allclose(fit_plane_ransac(pts, rng=0), [0.1, -0.2, 1.0], atol=1e-12)
+
+
 def test_road_plane_under_objects_and_walls():
     rng = np.random.default_rng(3)
     plane = (0.02, -0.01, -0.3)  # about 1.3 deg of slope, road 0.3 m below the origin

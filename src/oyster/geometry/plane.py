@@ -29,10 +29,25 @@ def plane_tilt_deg(plane: np.ndarray) -> float:
 
 
 def lstsq_plane(points: np.ndarray) -> np.ndarray:
-    """Least-squares ``(a, b, c)`` of ``(M >= 3, 3)`` points (vertical residuals)."""
+    """Least-squares ``(a, b, c)`` of ``(M >= 3, 3)`` points (vertical residuals).
+
+    Solved on the centred points by the 2 x 2 normal equations (a few passes over the points,
+    ~4x faster than an SVD of the (M, 3) design matrix); points (nearly) on one vertical plane,
+    where that system is singular, go to ``numpy.linalg.lstsq`` (its minimum-norm solution).
+    """
     pts = np.asarray(points, dtype=np.float64)
-    a = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
-    return np.linalg.lstsq(a, pts[:, 2], rcond=None)[0]
+    mean = pts.mean(axis=0)
+    d = pts - mean
+    dx, dy, dz = d[:, 0], d[:, 1], d[:, 2]
+    sxx, syy, sxy = dx @ dx, dy @ dy, dx @ dy
+    sxz, syz = dx @ dz, dy @ dz
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-9 * sxx * syy:  # collinear in x-y (or a single point): degenerate
+        a = np.column_stack([pts[:, 0], pts[:, 1], np.ones(len(pts))])
+        return np.linalg.lstsq(a, pts[:, 2], rcond=None)[0]
+    a_ = (sxz * syy - syz * sxy) / det
+    b_ = (syz * sxx - sxz * sxy) / det
+    return np.array([a_, b_, mean[2] - a_ * mean[0] - b_ * mean[1]])
 
 
 def fit_plane_ransac(
@@ -78,12 +93,16 @@ def fit_plane_ransac(
     c = tri[:, 0, 2] - a * tri[:, 0, 0] - b * tri[:, 0, 1]
     planes = np.column_stack([a, b, c])
     sub = pts if m <= score_points else pts[rng.choice(m, int(score_points), replace=False)]
-    resid = np.abs(sub[:, 2][None] - (planes[:, :1] * sub[:, 0] + planes[:, 1:2] * sub[:, 1]
-                                      + planes[:, 2:3]))
+    # All hypotheses' heights at once as one (T, 3) @ (3, S) product; residuals in place.
+    resid = planes @ np.vstack([sub[:, 0], sub[:, 1], np.ones(len(sub))])
+    np.subtract(resid, sub[:, 2], out=resid)
+    np.abs(resid, out=resid)
     inl = resid <= threshold
-    n_in = inl.sum(axis=1)
-    score = np.where(inl, resid, 0.0).sum(axis=1)
-    plane = planes[np.lexsort((score, -n_in))[0]]
+    n_in = np.count_nonzero(inl, axis=1)
+    # Ties on the inlier count are broken by the residual sum, needed for the tied ones only.
+    tied = np.flatnonzero(n_in == n_in.max())
+    score = np.sum(resid[tied], axis=1, where=inl[tied])
+    plane = planes[tied[np.argmin(score)]]
     for _ in range(2):
         inliers = np.abs(pts[:, 2] - plane_height(plane, pts)) <= threshold
         if inliers.sum() < 3:

@@ -109,30 +109,39 @@ def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = 
     n = len(bev)
     if n < 2:
         return np.zeros((0, 2), np.int64)
+    # Per-box columns once (1-D gathers per pair are cheaper than gathering (P, 5) rows; this
+    # runs at every tracker step on a few dozen boxes, where the number of operations counts).
+    x, y, length, width, yaw = (np.ascontiguousarray(col) for col in bev[:, :5].T)
     # boxes farther apart than the sum of their half-diagonals cannot intersect
-    i, j = _pairs_within(bev[:, :2], 0.5 * np.hypot(bev[:, 2], bev[:, 3]), groups)
+    i, j = _pairs_within_xy(x, y, 0.5 * np.hypot(length, width), groups)
     if len(i) == 0:
         return np.zeros((0, 2), np.int64)
     # p, q: both orders of every pair at once, so the bound below runs once for both frames
     m = len(i)
-    p, q = bev[np.concatenate((i, j))], bev[np.concatenate((j, i))]
-    # q's centre and axis-aligned half extents in p's frame, overlap with p's rectangle
-    c, s = np.cos(p[:, 4]), np.sin(p[:, 4])
-    dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+    p, q = np.concatenate((i, j)), np.concatenate((j, i))
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    c, s = cos[p], sin[p]
+    # q's centre and axis-aligned half extents in p's frame, overlap with p's rectangle;
+    # |cos|, |sin| of the relative heading from the angle-difference identities
+    dx, dy = x[q] - x[p], y[q] - y[p]
     u, v = c * dx + s * dy, c * dy - s * dx
-    phi = q[:, 4] - p[:, 4]
-    cp, sp = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-    eu = 0.5 * (cp * q[:, 2] + sp * q[:, 3])
-    ev = 0.5 * (sp * q[:, 2] + cp * q[:, 3])
-    hl, hw = 0.5 * p[:, 2], 0.5 * p[:, 3]
+    cq, sq = cos[q], sin[q]
+    cp, sp = np.abs(c * cq + s * sq), np.abs(c * sq - s * cq)
+    lq, wq = length[q], width[q]
+    eu = 0.5 * (cp * lq + sp * wq)
+    ev = 0.5 * (sp * lq + cp * wq)
+    hl, hw = 0.5 * length[p], 0.5 * width[p]
     ou = np.minimum(hl, u + eu) - np.maximum(-hl, u - eu)
     ov = np.minimum(hw, v + ev) - np.maximum(-hw, v - ev)
     bound = np.maximum(ou, 0.0) * np.maximum(ov, 0.0)
     inter = np.minimum(bound[:m], bound[m:])
-    union = p[:m, 2] * p[:m, 3] + q[:m, 2] * q[:m, 3] - inter
+    area = length * width
+    union = area[i] + area[j] - inter
     # a small relative margin so float rounding in the bound never drops a pair at the threshold
-    maybe = inter > iou * union * (1.0 - 1e-9) - 1e-12
-    return np.stack([i[maybe], j[maybe]], axis=1)
+    maybe = (inter > iou * union * (1.0 - 1e-9) - 1e-12).nonzero()[0]
+    out = np.empty((len(maybe), 2), np.int64)
+    out[:, 0], out[:, 1] = i[maybe], j[maybe]
+    return out
 
 
 def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
@@ -143,16 +152,23 @@ def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
     forward in x order (each pair once). A conservative filter: pairs at the limit are kept
     whatever the rounding (squared distances, a relative 1e-12).
     """
-    n = len(xy)
+    return _pairs_within_xy(np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]),
+                            reach, groups)
+
+
+def _pairs_within_xy(x: np.ndarray, y: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_pairs_within` on the ``(N,)`` coordinate columns."""
+    n = len(x)
     dense = n * (n - 1) // 2 <= DENSE_PAIRS // 2
     if dense:
         i, j = upper_pairs(n)
     else:
         radius = 2.0 * float(reach.max())
         if groups is None:
-            key, win = xy[:, 0], radius
+            key, win = x, radius
         else:  # one sweep for every group, as in _sweep_pairs
-            key = xy[:, 0] + _group_shift(xy[:, 0], xy[:, 0], radius) * groups
+            key = x + _group_shift(x, x, radius) * groups
             win = radius * (1.0 + 1e-9) + 1e-9
         order = key.argsort(kind="stable")
         ks = key[order]
@@ -163,11 +179,12 @@ def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None
         a = order[np.arange(n, dtype=np.int64).repeat(counts)]
         b = order[np.arange(int(end[-1]), dtype=np.int64) + (start - end + counts).repeat(counts)]
         i, j = np.minimum(a, b), np.maximum(a, b)
-    d = xy[i] - xy[j]
+    dx, dy = x[i] - x[j], y[i] - y[j]
     limit = reach[i] + reach[j]
-    keep = (d * d).sum(axis=1) < limit * limit * (1.0 + 1e-12)
+    keep = dx * dx + dy * dy < limit * limit * (1.0 + 1e-12)
     if groups is not None and dense:  # (sweep windows never cross groups)
         keep &= groups[i] == groups[j]
+    keep = keep.nonzero()[0]
     return i[keep], j[keep]
 
 
