@@ -168,7 +168,8 @@ def test_experiments_command_writes_the_comparison_table(tmp_path):
 def test_seed_labels_are_copied_from_a_run_with_the_same_labeler_and_data(reference, tmp_path,
                                                                              capsys):
     from oyster.config import load_config
-    from oyster.selftrain.loop import SelfTrainingLoop, seed_inputs
+    from oyster.selftrain.loop import SelfTrainingLoop
+    from oyster.selftrain.seed_reuse import seed_inputs
 
     cfg = load_config(SMOKE)
     cfg["seed_everything"] = 7  # another run seed: the seed labels do not depend on it

@@ -73,7 +73,7 @@ def persistence_filter(source: Any, log_id: str, frames: np.ndarray, boxes: list
         window = pp.window_indices(int(i), list(range(n)))
         pts, _, pose = prepared(int(i))
         scores = pp.frame_scores(log_id, int(i), pts, pose,
-                                 lambda: [prepared(j) for j in window if j != i])
+                                 lambda w=window, i=i: [prepared(j) for j in w if j != i])
         inside = points_in_boxes(pts[:, :2], b.bev)  # (M, B) bool (oyster.geometry)
         counts = inside.sum(axis=0)
         # Percentile of each box's point scores: NaN outside the box, nanpercentile per column.

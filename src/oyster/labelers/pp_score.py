@@ -164,8 +164,8 @@ class PPScoreLabeler:
         self.criterion = criterion
         self.heading_step = math.radians(heading_step_deg)
         self.min_area, self.max_size = float(min_area), float(max_size)
-        self.score_cache = (score_cache if score_cache is None or isinstance(score_cache, ScoreCache)
-                            else ScoreCache(score_cache))
+        self.score_cache = (ScoreCache(score_cache) if isinstance(score_cache, (str, os.PathLike))
+                            else score_cache)
 
     def score_params(self) -> dict[str, Any]:
         """What a frame's PP scores depend on besides the data (the score cache's key)."""

@@ -52,6 +52,7 @@ from oyster.selftrain.ranks import (
     trainer_rank,
     write_failure,
 )
+from oyster.selftrain.seed_reuse import seed_inputs, seed_label_donor
 from oyster.selftrain.settings import SelfTrainSettings
 from oyster.selftrain.state import RunDir, atomic_write_json, remove
 from oyster.selftrain.steps import StepName
@@ -62,20 +63,6 @@ from oyster.structures import Region
 KILL_ENV = "OYSTER_SELFTRAIN_KILL_AT"
 
 Hook = Callable[[str], None]
-
-
-def seed_inputs(config: Mapping[str, Any]) -> dict[str, Any]:
-    """What a run's seed labels depend on, from its full config: the data source (less its frame
-    cache folder, which changes no frame), the splits, the labeler and its parameters. The run
-    seed is not among them: every seed labeler is deterministic on its own parameters."""
-    data = dict(get_path(config, "data.init_args") or {})
-    source = copy.deepcopy(data.get("source"))
-    if isinstance(source, dict) and isinstance(source.get("options"), dict):
-        source["options"].pop("cache_dir", None)
-    section = dict(config.get("selftrain") or {})
-    return {"source": source, "splits": data.get("splits"),
-            "train_split": data.get("train_split"), "val_split": data.get("val_split"),
-            "labeler": section.get("labeler"), "labeler_params": section.get("labeler_params")}
 
 
 # -- the loop ---------------------------------------------------------------------------------
@@ -98,9 +85,10 @@ class SelfTrainingLoop:
             ``oyster experiments`` gives every run of a suite the same one.
         seed_labels_from: other run directories (or one) whose seed labels to copy instead of
             labelling again: the first whose ``round_0/seed`` is complete and that labelled the
-            same data with the same labeler and parameters (:func:`seed_inputs`); none such:
-            this run labels. ``oyster experiments`` passes the suite's earlier runs: seed labels
-            do not depend on the run seed, and the ablation's runs share one labeler.
+            same data with the same labeler and parameters
+            (:func:`oyster.selftrain.seed_reuse.seed_inputs`); none such: this run labels.
+            ``oyster experiments`` passes the suite's earlier runs: seed labels do not depend on
+            the run seed, and the ablation's runs share one labeler.
     """
 
     def __init__(
@@ -390,24 +378,9 @@ class SelfTrainingLoop:
                           context={"source": seed_inputs(self.config)["source"]})
 
     def seed_label_donor(self, outputs: Sequence[Path]) -> Path | None:
-        """The first of ``seed_labels_from`` that can give this run its seed labels: its
-        ``round_0/seed`` is complete, the stores ``outputs`` (paths in this run) exist there,
-        and its :func:`seed_inputs` equal this run's. None when none can."""
-        mine = seed_inputs(self.config)
-        for other in self.seed_labels_from:
-            if other.resolve() == self.run_dir.root.resolve():
-                continue
-            donor = RunDir(other)
-            try:
-                if not donor.exists or not donor.done(str(StepName(0, "seed"))):
-                    continue
-                theirs = donor.load().get("config") or {}
-            except (OSError, ValueError, DataError):
-                continue
-            if (seed_inputs(theirs) == mine
-                    and all((other / p.relative_to(self.run_dir.root)).is_dir() for p in outputs)):
-                return other
-        return None
+        """The first of ``seed_labels_from`` that can give this run its seed labels
+        (:func:`oyster.selftrain.seed_reuse.seed_label_donor`), or None."""
+        return seed_label_donor(self.seed_labels_from, self.run_dir.root, self.config, outputs)
 
     def refine_options(self, k: int) -> steps.RefineOptions:
         """What round ``k``'s refine step does, from the settings and the schedule."""
