@@ -8,7 +8,9 @@ The scene: ``--objects`` objects in lanes of a 200 m ring road (one speed per la
 sigma = 0.1 m, plus 5 false positives per frame, seen from an ego driving 1 m per frame (poses
 applied); ``--objects 10`` gives ~14.5 boxes per frame. Printed: frames/s (frames of the log
 divided by the wall time of ``temporal_consistency``, both directions) for the greedy and
-Hungarian trackers, without NMS, and for the full refinement; and, as the reference timed in the
+Hungarian trackers, without NMS, for the full refinement, and for 8 such logs (other seeds)
+tracked together by ``oyster.tracking.track_logs`` (frames of all 8 logs per second: what the
+refine step does with its logs); and, as the reference timed in the
 same run (interleaved, median of ``--repeat``), the same tracker with a plain
 one-tracklet-at-a-time Python loop as the greedy matcher: each row's ratio to it is the median
 of the per-repeat ratios. All of it idle and with one busy process per core
@@ -33,7 +35,10 @@ import numpy as np
 from oyster.geometry import invert_rigid, se3_from_xyz_yaw
 from oyster.refine import refine_log
 from oyster.structures import Boxes
-from oyster.tracking import OnlineTracker, temporal_consistency
+from oyster.tracking import OnlineTracker, temporal_consistency, track_logs
+
+#: Logs tracked together in the lock-step row.
+MANY = 8
 
 
 def make_log(frames: int, objects: int, seed: int = 0) -> tuple[list[Boxes], np.ndarray]:
@@ -222,6 +227,7 @@ def main() -> None:
 
     for objects in args.objects:
         frames, poses = make_log(args.frames, objects)
+        many = [(frames, poses)] + [make_log(args.frames, objects, seed=k) for k in range(1, MANY)]
         n_boxes = np.mean([len(b) for b in frames])
         calls, mean_pairs = count_nms_calls(frames, poses)
         print(f"\n{args.frames} frames, {objects} objects: {n_boxes:.1f} boxes per frame; "
@@ -237,7 +243,10 @@ def main() -> None:
             "greedy without NMS (nms_iou=None)": lambda f=frames, p=poses: temporal_consistency(
                 f, p, tracker=OnlineTracker(nms_iou=None)),
             "refine_log (track + filter + refine)": lambda f=frames, p=poses: refine_log(f, p),
+            # Frames/s over all logs: MANY logs of the same kind (other seeds), one lock-step run.
+            f"greedy, {MANY} logs in lock-step (track_logs)": lambda m=many: track_logs(m),
         }
+        per_run = {name: args.frames * (MANY if "lock-step" in name else 1) for name in runs}
         conditions = [("idle", contextlib.nullcontext(0))]
         if not args.no_load:
             conditions.append(("load", competing_load(args.load_seconds)))
@@ -245,8 +254,11 @@ def main() -> None:
             with ctx as n:
                 tag = label if not n else f"{label}{n}"
                 for name, (sec, ratio) in timed_against(runs, reference, args.repeat).items():
-                    print(f"  {tag:<6} {name:40s} {args.frames / sec:8.0f} frames/s  "
-                          f"({1e3 * sec / args.frames:.3f} ms/frame, x{ratio:.2f} vs reference)")
+                    n_frames = per_run[name]
+                    # ratio: frames per second against the reference's
+                    ratio *= n_frames / args.frames
+                    print(f"  {tag:<6} {name:40s} {n_frames / sec:8.0f} frames/s  "
+                          f"({1e3 * sec / n_frames:.3f} ms/frame, x{ratio:.2f} vs reference)")
     print("target: >= 2000 frames/s for the greedy tracker at ~10 boxes per frame. The gap "
           "between 'greedy' and 'greedy without NMS' is the per-step NMS: the candidate search "
           "over all tracklets, the IoU bound and the exact IoU of the few candidate pairs.")

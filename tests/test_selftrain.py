@@ -384,3 +384,36 @@ def test_selftrain_print_config_shows_the_resolved_section_and_runs_nothing(tmp_
     assert shown["selftrain"]["rounds"] == 2 and shown["selftrain"]["q"] == 4.0
     assert shown["selftrain"]["tracker"] == "greedy"  # defaults filled in
     assert not run.exists()
+
+
+def test_refine_labels_tracks_logs_in_batches_exactly_as_one_by_one(tmp_path, monkeypatch):
+    from oyster.data.sources import build_source
+    from oyster.labelstore import LabelStore
+    from oyster.selftrain import steps
+
+    source = build_source({"name": "synthetic", "options": {"num_logs": 3, "frames_per_log": 9}})
+    logs = source.log_ids()
+    store = LabelStore(tmp_path / "in")
+    rng = np.random.default_rng(0)
+    for log in logs:
+        n = source.num_frames(log)
+        start, vel = rng.uniform(-20, 20, (6, 2)) + [40, 0], rng.normal(0, 0.5, (6, 2))
+        boxes = []
+        for t in range(n):  # moving boxes (ego frame), some missed, plus false positives
+            xy = start + t * vel + rng.normal(0, 0.1, (6, 2))
+            bev = np.column_stack([xy, rng.uniform(3.5, 4.5, 6), rng.uniform(1.6, 2.0, 6),
+                                   rng.uniform(-0.2, 0.2, 6)])[rng.random(6) < 0.85]
+            boxes.append(Boxes.from_bev(bev, score=np.ones(len(bev))))
+        store.write(log, boxes, timestamps_ns=source.timestamps(log), frame_indices=list(range(n)),
+                    round=1, source="test")
+    options = steps.RefineOptions(q=3.0, fill_missed=True)
+    monkeypatch.setattr(steps, "LOGS_PER_TRACKING_BATCH", 2)  # batches of 2, then 1
+    seen = []
+    steps.refine_labels(source, tmp_path / "in", tmp_path / "out", logs, options,
+                        on_log=lambda log, r: seen.append(log))
+    assert seen == logs
+    out = LabelStore(tmp_path / "out")
+    for log in logs:
+        alone = steps.refine_log_labels(source, store, log, options)
+        assert out.read(log) == alone.boxes
+        assert any(b.ignore.any() for b in alone.boxes)  # the filter did something

@@ -508,3 +508,30 @@ def test_batched_rigidity_check_equals_is_rigid():
     poses[6, 2, 3] = 1e7  # far away is fine
     np.testing.assert_array_equal(_rigid_poses(poses), [is_rigid(p) for p in poses])
     assert _rigid_poses(np.zeros((0, 4, 4))).shape == (0,)
+
+
+@pytest.mark.parametrize("name", TRACKER_NAMES)
+def test_track_logs_equals_track_log_per_log(name):
+    from oyster.tracking import track_log, track_logs
+
+    rng = np.random.default_rng(8)
+    logs = []
+    for seed, t in ((10, 14), (11, 25), (12, 0), (13, 1)):  # different lengths, an empty log
+        frames = [Boxes.from_bev(b) for b in _noisy_scene(seed, t=t)]
+        poses = np.array([se3_from_xyz_yaw(rng.normal(0, 50), rng.normal(0, 50), 0.0,
+                                           rng.uniform(-3, 3)) for _ in range(t)]
+                         ).reshape(t, 4, 4)
+        logs.append((frames, poses))
+    together = track_logs(logs, name, log_ids=["a", "b", "c", "d"])
+    for (frames, poses), x in zip(logs, together, strict=True):
+        y = track_log(frames, poses, name)
+        for u, v in zip(x.consistency + x.track_id, y.consistency + y.track_id, strict=True):
+            np.testing.assert_array_equal(u, v)
+        np.testing.assert_array_equal(x.world_from_log, y.world_from_log)
+        for res_x, res_y in ((x.forward, y.forward), (x.backward, y.backward)):
+            assert [(p.track_id, p.frames.tolist()) for p in res_x.tracklets] == [
+                (q.track_id, q.frames.tolist()) for q in res_y.tracklets]
+            for p, q in zip(res_x.tracklets, res_y.tracklets, strict=True):
+                np.testing.assert_array_equal(p.bev, q.bev)
+    with pytest.raises(DataError, match="2 logs but 1 log ids"):
+        track_logs(logs[:2], name, log_ids=["a"])

@@ -215,8 +215,19 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
     Warns on stderr when the short-tracklet filter is on and the log has too few frames for any
     box to be kept (:func:`min_frames_for_kept`).
     """
-    from oyster.tracking import attach_tracks, track_log
+    prepared = _prepare_log(source, store, log_id, options)
+    tracks = None
+    if options.tracking:
+        from oyster.tracking import track_log
 
+        tracks = track_log(prepared.boxes, prepared.poses, options.tracker, log_id=log_id,
+                           **dict(options.tracker_params))
+    return _finish_log(log_id, prepared, tracks, options)
+
+
+def _prepare_log(source: Any, store: Any, log_id: str, options: RefineOptions) -> RefinedLog:
+    """A log's labels read and checked against ``source``, before tracking: canonical sides and
+    MODEST's persistence filter applied as ``options`` say (``tracks`` still None)."""
     if not store.has(log_id):
         raise DataError(f"{store.root}: no labels for log {log_id!r}")
     info = store.check_source(log_id, source, complete=False)
@@ -230,15 +241,22 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
 
         boxes = persistence_filter(source, log_id, frames, boxes, options.labeler_params,
                                    options.persistence_threshold, options.score_cache)
-    tracks = None
-    if options.tracking:
-        tracks = track_log(boxes, poses, options.tracker, log_id=log_id,
-                           **dict(options.tracker_params))
+    return RefinedLog(list(boxes), frames, poses, None, info)
+
+
+def _finish_log(log_id: str, prepared: RefinedLog, tracks: Any, options: RefineOptions
+                ) -> RefinedLog:
+    """The refine step after tracking: ``tracks`` (None without tracking) attached, missed
+    detections filled in, the refiners, and the too-few-frames warning."""
+    boxes = prepared.boxes
+    if tracks is not None:
+        from oyster.tracking import attach_tracks
+
         boxes = attach_tracks(boxes, tracks)
         if options.fill_missed:
             from oyster.tracking import with_filled_in
 
-            boxes = with_filled_in(boxes, tracks, poses)
+            boxes = with_filled_in(boxes, tracks, prepared.poses)
         for refiner in options.chain():
             boxes = refiner(boxes)
         if (options.short_filter and len(boxes) < min_frames_for_kept(options.q)
@@ -250,7 +268,12 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
                        f"needs to reach m̃ >= q = {options.q:g}: every box of this log is marked "
                        "ignored (label more frames, lower q or switch the short filter off)",
                        file=sys.stderr)
-    return RefinedLog(list(boxes), frames, poses, tracks, info)
+    return RefinedLog(list(boxes), prepared.frames, prepared.poses, tracks, prepared.info)
+
+
+#: Logs tracked together by :func:`refine_labels` (:func:`oyster.tracking.track_logs`: one set
+#: of vectorised tracker steps for all of them; bounded so memory stays a few logs' labels).
+LOGS_PER_TRACKING_BATCH = 16
 
 
 def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.PathLike[str] | None,
@@ -258,6 +281,10 @@ def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.Pat
                   on_log: Callable[[str, RefinedLog], None] | None = None,
                   progress: bool = False) -> None:
     """Refine ``log_ids`` of the store ``labels`` into the store ``out`` (None: write nothing).
+
+    The logs are tracked :data:`LOGS_PER_TRACKING_BATCH` at a time in lock-step
+    (:func:`oyster.tracking.track_logs`), which gives each log exactly what
+    :func:`refine_log_labels` gives it alone.
 
     Args:
         round_index: the output's recorded ``round`` (None keeps each input file's).
@@ -270,16 +297,29 @@ def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.Pat
 
     src = LabelStore(labels)
     dest = None if out is None else LabelStore(out)
-    for log_id in tqdm(list(log_ids), desc="refine", unit="log", disable=not progress):
-        result = refine_log_labels(source, src, log_id, options)
-        if dest is not None:
-            name = result.info.source
-            dest.write(log_id, result.boxes, timestamps_ns=result.info.timestamps_ns,
-                       frame_indices=result.frames,
-                       round=result.info.round if round_index is None else round_index,
-                       source=f"{name}+refine" if name else "refine")
-        if on_log is not None:
-            on_log(log_id, result)
+    log_ids = list(log_ids)
+    bar = tqdm(total=len(log_ids), desc="refine", unit="log", disable=not progress)
+    for start in range(0, len(log_ids), LOGS_PER_TRACKING_BATCH):
+        batch = log_ids[start:start + LOGS_PER_TRACKING_BATCH]
+        prepared = [_prepare_log(source, src, log_id, options) for log_id in batch]
+        tracks: list[Any] = [None] * len(batch)
+        if options.tracking:
+            from oyster.tracking import track_logs
+
+            tracks = track_logs([(p.boxes, p.poses) for p in prepared], options.tracker,
+                                log_ids=batch, **dict(options.tracker_params))
+        for log_id, prep, trk in zip(batch, prepared, tracks, strict=True):
+            result = _finish_log(log_id, prep, trk, options)
+            if dest is not None:
+                name = result.info.source
+                dest.write(log_id, result.boxes, timestamps_ns=result.info.timestamps_ns,
+                           frame_indices=result.frames,
+                           round=result.info.round if round_index is None else round_index,
+                           source=f"{name}+refine" if name else "refine")
+            if on_log is not None:
+                on_log(log_id, result)
+            bar.update(1)
+    bar.close()
 
 
 # -- fit and predict --------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from oyster.tracking.consistency import (
     temporal_consistency,
     to_log_frame,
     track_log,
+    track_logs,
     with_filled_in,
 )
 from oyster.tracking.greedy import (
@@ -47,5 +48,6 @@ __all__ = [
     "temporal_consistency",
     "to_log_frame",
     "track_log",
+    "track_logs",
     "with_filled_in",
 ]

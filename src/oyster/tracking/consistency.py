@@ -139,20 +139,55 @@ def track_log(
     Returns:
         :class:`LogTracks`: both passes, m̃ and forward ids per box, tracklets in the log frame.
     """
+    return track_logs([(boxes_per_frame, poses)], tracker, [log_id], **params)[0]
+
+
+def track_logs(
+    logs: Sequence[tuple[Sequence[Boxes], np.ndarray]],
+    tracker: str | OnlineTracker | Any = "greedy",
+    log_ids: Sequence[str] | None = None,
+    **params: Any,
+) -> list[LogTracks]:
+    """Track several logs, each forward and backward, in one lock-step run.
+
+    The result for each log is exactly :func:`track_log`'s on it alone (each log in its own log
+    frame; no pair, match or suppression crosses logs or directions). A tracker with
+    ``track_many`` (the built-in ones) then runs one set of vectorised steps for all ``2 L``
+    sequences, so the fixed numpy cost of a step is paid once per step for all logs instead of once
+    per log: the refine step tracks its logs this way.
+
+    Args:
+        logs: per log, ``(boxes_per_frame, poses)`` as in :func:`track_log` (lengths may differ).
+        tracker, **params: as in :func:`track_log`.
+        log_ids: per log, its id for error messages (None: none).
+
+    Returns:
+        one :class:`LogTracks` per log, in order.
+    """
     trk = build_tracker(tracker, **params)
-    frames = to_log_frame(boxes_per_frame, poses, log_id)
-    t_total = len(frames)
-    order = np.arange(t_total)
-    if hasattr(trk, "track_many"):  # both directions in lock-step, in one vectorised state
-        fwd, bwd_rev = trk.track_many([frames, frames[::-1]], [order, order[::-1]])
+    ids = [""] * len(logs) if log_ids is None else list(log_ids)
+    if len(ids) != len(logs):
+        raise DataError(f"track_logs: {len(logs)} logs but {len(ids)} log ids")
+    frames = [to_log_frame(boxes, poses, lid)
+              for (boxes, poses), lid in zip(logs, ids, strict=True)]
+    orders = [np.arange(len(f)) for f in frames]
+    if hasattr(trk, "track_many"):  # every log and direction in one vectorised state
+        seqs = [s for f in frames for s in (f, f[::-1])]
+        fids = [o for order in orders for o in (order, order[::-1])]
+        res = trk.track_many(seqs, fids)
+        passes = [(res[2 * k], res[2 * k + 1]) for k in range(len(frames))]
     else:
-        fwd = trk.track(frames, order)
-        bwd_rev = trk.track(frames[::-1], order[::-1])
-    bwd = TrackingResult(bwd_rev.consistency[::-1], bwd_rev.track_id[::-1], bwd_rev.tracklets)
-    m = [np.maximum(a, b) for a, b in zip(fwd.consistency, bwd.consistency, strict=True)]
-    poses = np.asarray(poses, dtype=np.float64)
-    origin = poses[0].copy() if t_total else np.eye(4)
-    return LogTracks(fwd, bwd, m, list(fwd.track_id), origin)
+        passes = [(trk.track(f, o), trk.track(f[::-1], o[::-1]))
+                  for f, o in zip(frames, orders, strict=True)]
+    out = []
+    for (fwd, bwd_rev), (_, poses) in zip(passes, logs, strict=True):
+        bwd = TrackingResult(bwd_rev.consistency[::-1], bwd_rev.track_id[::-1],
+                             bwd_rev.tracklets)
+        m = [np.maximum(a, b) for a, b in zip(fwd.consistency, bwd.consistency, strict=True)]
+        poses = np.asarray(poses, dtype=np.float64)
+        origin = poses[0].copy() if len(fwd.consistency) else np.eye(4)
+        out.append(LogTracks(fwd, bwd, m, list(fwd.track_id), origin))
+    return out
 
 
 def temporal_consistency(
