@@ -298,28 +298,28 @@ def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.Pat
     src = LabelStore(labels)
     dest = None if out is None else LabelStore(out)
     log_ids = list(log_ids)
-    bar = tqdm(total=len(log_ids), desc="refine", unit="log", disable=not progress)
-    for start in range(0, len(log_ids), LOGS_PER_TRACKING_BATCH):
-        batch = log_ids[start:start + LOGS_PER_TRACKING_BATCH]
-        prepared = [_prepare_log(source, src, log_id, options) for log_id in batch]
-        tracks: list[Any] = [None] * len(batch)
-        if options.tracking:
-            from oyster.tracking import track_logs
+    # closed on an error too, so that the error message starts on a line of its own
+    with tqdm(total=len(log_ids), desc="refine", unit="log", disable=not progress) as bar:
+        for start in range(0, len(log_ids), LOGS_PER_TRACKING_BATCH):
+            batch = log_ids[start:start + LOGS_PER_TRACKING_BATCH]
+            prepared = [_prepare_log(source, src, log_id, options) for log_id in batch]
+            tracks: list[Any] = [None] * len(batch)
+            if options.tracking:
+                from oyster.tracking import track_logs
 
-            tracks = track_logs([(p.boxes, p.poses) for p in prepared], options.tracker,
-                                log_ids=batch, **dict(options.tracker_params))
-        for log_id, prep, trk in zip(batch, prepared, tracks, strict=True):
-            result = _finish_log(log_id, prep, trk, options)
-            if dest is not None:
-                name = result.info.source
-                dest.write(log_id, result.boxes, timestamps_ns=result.info.timestamps_ns,
-                           frame_indices=result.frames,
-                           round=result.info.round if round_index is None else round_index,
-                           source=f"{name}+refine" if name else "refine")
-            if on_log is not None:
-                on_log(log_id, result)
-            bar.update(1)
-    bar.close()
+                tracks = track_logs([(p.boxes, p.poses) for p in prepared], options.tracker,
+                                    log_ids=batch, **dict(options.tracker_params))
+            for log_id, prep, trk in zip(batch, prepared, tracks, strict=True):
+                result = _finish_log(log_id, prep, trk, options)
+                if dest is not None:
+                    name = result.info.source
+                    dest.write(log_id, result.boxes, timestamps_ns=result.info.timestamps_ns,
+                               frame_indices=result.frames,
+                               round=result.info.round if round_index is None else round_index,
+                               source=f"{name}+refine" if name else "refine")
+                if on_log is not None:
+                    on_log(log_id, result)
+                bar.update(1)
 
 
 # -- fit and predict --------------------------------------------------------------------------
