@@ -111,6 +111,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         "--only`); default: every row of each suite")
     p.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="run seeds: each suite once per seed, cells mean ± std over them")
+    p.add_argument("--seed_labels_from", nargs="+", default=[],
+                   help="earlier --out folders whose runs may give these runs their seed labels "
+                        "(same data, labeler, parameters; e.g. another schedule)")
     own, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
     args = p.parse_args(own)
     args.overrides = overrides
@@ -146,7 +149,9 @@ def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, di
             if not only:
                 continue  # no row of this suite asked for
         rows = run_suite(suite, cfg, out / suite, only=only, overrides=args.overrides,
-                         seeds=getattr(args, "seeds", None))
+                         seeds=getattr(args, "seeds", None),
+                         seed_labels_from=[Path(d) / suite
+                                           for d in getattr(args, "seed_labels_from", [])])
         elapsed = time.perf_counter() - t0
         timing = out / suite / "wall_time.json"
         total = elapsed + (json.loads(timing.read_text())["wall_s"] if timing.is_file() else 0.0)

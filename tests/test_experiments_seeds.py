@@ -417,3 +417,16 @@ def test_reproduce_single_seed_page_still_works(tmp_path):
     assert "Schedule: epochs per round 2" in text and "the config's own schedule" in text
     assert "one seed (the config's `seed_everything`)" in text
     assert "| OYSTER ≥ 2 × DBSCAN + init-train | " in text and "one seed: no std" in text
+
+
+def test_run_suite_offers_the_runs_of_earlier_folders_as_seed_label_donors(tmp_path, fake_loop):
+    from oyster.config import load_config
+    from oyster.selftrain.experiments import run_suite
+
+    cfg = load_config(SMOKE)
+    run_suite("baselines", cfg, tmp_path / "a", only=["DBSCAN"], seeds=[0, 1])
+    fake_loop.donors.clear()
+    run_suite("baselines", cfg, tmp_path / "b", only=["DBSCAN"], seeds=[0],
+              seed_labels_from=[tmp_path / "a", tmp_path / "nowhere"])
+    # every run directory of the earlier folder (either layout), before this call's own runs
+    assert fake_loop.donors == [("seed_0/dbscan_st", ["seed_0/dbscan_st", "seed_1/dbscan_st"])]

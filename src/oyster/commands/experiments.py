@@ -13,6 +13,7 @@ def experiments(
     preset: str | None = None,
     force_new_round: bool = False,
     seeds: list[int] | None = None,
+    seed_labels_from: list[str] | None = None,
     overrides: list[str] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the ablation or baseline suite and write OUT/comparison.md, .csv and a recall plot.
@@ -41,6 +42,9 @@ def experiments(
         preset: base selftrain schedule (pandaset, av2, synthetic).
         force_new_round: accept changed configs of existing runs.
         seeds: run seeds, one set of runs each (--seeds 0 1 2, or --seeds '[0, 1, 2]').
+        seed_labels_from: earlier --out folders of this suite whose runs may give these runs
+            their seed labels (copied when the data, labeler and parameters are the same, e.g.
+            another schedule); the runs of this invocation always may.
         overrides: the --SECTION.KEY VALUE options (collected from the command line).
     """
     from oyster.lightning_cli import close_process_group
@@ -52,7 +56,8 @@ def experiments(
     cfg = with_preset(load_experiment_config(config), preset)
     try:
         rows = run_suite(suite, cfg, out, only=only, overrides=list(overrides or []),
-                         force_new_round=force_new_round, seeds=seeds)
+                         force_new_round=force_new_round, seeds=seeds,
+                         seed_labels_from=list(seed_labels_from or []))
     finally:
         close_process_group()
     if rows:

@@ -93,6 +93,7 @@ def run_suite(
     force_new_round: bool = False,
     overrides: Sequence[str] = (),
     seeds: Sequence[int] | None = None,
+    seed_labels_from: Sequence[str | Path] = (),
 ) -> list[dict[str, Any]]:
     """Run (or resume) every run of ``suite`` under ``out`` and write the comparison table.
 
@@ -105,6 +106,10 @@ def run_suite(
         seeds: run seeds (``seed_everything``): each is a whole set of runs under
             ``out/seed_<s>``, and ``out/comparison.*`` aggregates them. None: one set of runs
             directly under ``out`` with the config's seed (the single-run layout).
+        seed_labels_from: earlier output folders (of this suite, either layout) whose runs may
+            give this call's runs their seed labels, as this call's earlier runs do
+            (:func:`oyster.selftrain.seed_reuse.seed_label_donor` checks that the data, labeler
+            and parameters are the same), e.g. a second schedule over the same data.
     Returns:
         the table rows ``{"name", "run", "round", "metrics", ...cells}``; with ``seeds`` the
         aggregated rows (:func:`oyster.selftrain.aggregate.aggregate`: ``metrics`` the means,
@@ -123,7 +128,11 @@ def run_suite(
     base = base_settings.to_dict()
     runs, rows = plan(suite, only, base_settings.rounds)
     lead = True
-    earlier: list[Path] = []  # runs of this call: donors of seed labels (same labeler, data)
+    # Donors of seed labels (same labeler, data): the given folders' runs, then this call's.
+    earlier: list[Path] = [run_dir for folder in seed_labels_from
+                           for run_dir in sorted(Path(folder).glob("*/state.json"))
+                           + sorted(Path(folder).glob("seed_*/*/state.json"))]
+    earlier = [p.parent for p in earlier]
     for seed in seeds if seeds is not None else [None]:
         where = out if seed is None else seed_dir(out, seed)
         for run in runs:
