@@ -112,8 +112,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="run seeds: each suite once per seed, cells mean ± std over them")
     p.add_argument("--seed_labels_from", nargs="+", default=[],
-                   help="earlier --out folders whose runs may give these runs their seed labels "
-                        "(same data, labeler, parameters; e.g. another schedule)")
+                   help="earlier --out folders (either suite) whose runs may give these runs "
+                        "their seed labels (same data, labeler, parameters; e.g. another schedule)")
     own, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
     args = p.parse_args(own)
     args.overrides = overrides
@@ -150,8 +150,10 @@ def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, di
                 continue  # no row of this suite asked for
         rows = run_suite(suite, cfg, out / suite, only=only, overrides=args.overrides,
                          seeds=getattr(args, "seeds", None),
-                         seed_labels_from=[Path(d) / suite
-                                           for d in getattr(args, "seed_labels_from", [])])
+                         # any suite's runs may donate (the loop compares the seed inputs)
+                         seed_labels_from=[Path(d) / name
+                                           for d in getattr(args, "seed_labels_from", [])
+                                           for name in ("baselines", "ablation")])
         elapsed = time.perf_counter() - t0
         timing = out / suite / "wall_time.json"
         total = elapsed + (json.loads(timing.read_text())["wall_s"] if timing.is_file() else 0.0)
