@@ -214,16 +214,22 @@ def side_by_side(rows: Sequence[Mapping[str, Any]], paper: Mapping[str, Sequence
     return "\n".join(lines)
 
 
-def claims(results: Mapping[str, Mapping[str, Any]]) -> list[Any]:
-    """The paper's claims (``oyster.selftrain.aggregate.check_claims``) on the rows of every suite
-    run; single-seed rows count as one seed each (no std: tolerance 0)."""
-    from oyster.selftrain.aggregate import aggregate, check_claims
+#: The other metrics the claims are also checked on (the paper's tables report them all; AP at
+#: IoU 0.5, ``CLAIM_KEY``, is the headline).
+SECONDARY_CLAIM_KEYS = ("ap@iou0.3", "ap@dtc1")
+
+
+def claims(results: Mapping[str, Mapping[str, Any]], key: str | None = None) -> list[Any]:
+    """The paper's claims (``oyster.selftrain.aggregate.check_claims``, on ``key``, default AP at
+    IoU 0.5) on the rows of every suite run; single-seed rows count as one seed each (no std:
+    tolerance 0)."""
+    from oyster.selftrain.aggregate import CLAIM_KEY, aggregate, check_claims
 
     rows = []
     for r in results.values():
         got = list(r["rows"])
         rows += got if any("std" in x for x in got) else aggregate({0: got})
-    return check_claims(rows)
+    return check_claims(rows, key or CLAIM_KEY)
 
 
 def suite_dirs(out: Path, suite: str, seeds: Sequence[int] | None) -> list[Path]:
@@ -433,6 +439,9 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
               "DBSCAN + init-train by the means ([selftrain.md](selftrain.md#several-seeds)). "
               + ("" if seeds else "One seed: no std, every tolerance is 0."), "",
               claims_markdown(claims(results)), ""]
+    for key in SECONDARY_CLAIM_KEYS:
+        lines += [f"The same claims on {key} (all ranges):", "",
+                  claims_markdown(claims(results, key), key), ""]
     lines += ["## Near (0-40 m) / far (40-80 m) breakdown", "",
               "The paper gives M1-M3 by range (its appendix); every row of ours is shown.", ""]
     for title, bucket in BUCKETS.items():

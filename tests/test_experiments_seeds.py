@@ -395,6 +395,10 @@ def test_reproduce_page_shows_mean_std_n_and_the_claims(tmp_path, capsys):
     assert "Schedule: epochs per round 1" in text and "**a reduced schedule**" in text
     assert "## The paper's claims on our numbers" in text
     assert "| M6 ≥ M5 within 1 std | " in text and "| OYSTER ≥ 2 × DBSCAN + init-train | " in text
+    # ... and again on the secondary metrics, each its own table
+    for key in ("ap@iou0.3", "ap@dtc1"):
+        part = text.split(f"The same claims on {key} (all ranges):")[1].split("\n\n")[1]
+        assert part.startswith(f"| claim ({key}, all ranges) |") and "| DBSCAN < PP score |" in part
     # Compute per run names each seed's run directory.
     assert "`seed_0/oyster` 1.0 min" in text
     table3 = text.split("## Table 3")[1].split("##")[0]
