@@ -243,10 +243,11 @@ def main() -> None:
             "greedy without NMS (nms_iou=None)": lambda f=frames, p=poses: temporal_consistency(
                 f, p, tracker=OnlineTracker(nms_iou=None)),
             "refine_log (track + filter + refine)": lambda f=frames, p=poses: refine_log(f, p),
-            # Frames/s over all logs: MANY logs of the same kind (other seeds), one lock-step run.
-            f"greedy, {MANY} logs in lock-step (track_logs)": lambda m=many: track_logs(m),
         }
-        per_run = {name: args.frames * (MANY if "lock-step" in name else 1) for name in runs}
+        # Frames/s over all logs: MANY logs of the same kind (other seeds), one lock-step run.
+        lockstep = f"greedy, {MANY} logs in lock-step (track_logs)"
+        runs[lockstep] = lambda m=many: track_logs(m)
+        per_run = {name: args.frames for name in runs} | {lockstep: args.frames * MANY}
         conditions = [("idle", contextlib.nullcontext(0))]
         if not args.no_load:
             conditions.append(("load", competing_load(args.load_seconds)))

@@ -116,9 +116,10 @@ class PPScoreLabeler:
             defaults).
         criterion, heading_step_deg, min_area, max_size: box fitting and filters, as ``dbscan``.
         score_cache: a :class:`oyster.labelers.score_cache.ScoreCache` (or its folder) where each
-            frame's PP scores are kept, keyed by :meth:`score_params`; None = none. Used when
-            the frame's log and index are known (:meth:`label_log`, ``__call__``, the
-            persistence filter). ``oyster selftrain`` gives its runs one.
+            frame's PP scores are kept, keyed by :meth:`score_params`; None = none. Used where
+            the window is the log's own (:meth:`label_log` and the persistence filter; not
+            ``__call__``, whose caller picks the context frames). ``oyster selftrain`` gives its
+            runs one.
     """
 
     def __init__(

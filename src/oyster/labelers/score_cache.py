@@ -58,10 +58,14 @@ class ScoreCache:
     def __repr__(self) -> str:
         return f"ScoreCache({str(self.root)!r})"
 
+    def _key_text(self, params: Mapping[str, Any]) -> str:
+        """What the key hashes (and ``key.json`` records), as canonical JSON."""
+        return _canonical({"format": FORMAT_VERSION, "params": dict(params),
+                           "context": self.context})
+
     def folder(self, params: Mapping[str, Any]) -> Path:
         """The folder of the scores computed with ``params`` (the labeler's score parameters)."""
-        text = _canonical({"format": FORMAT_VERSION, "params": dict(params),
-                           "context": self.context})
+        text = self._key_text(params)
         if text not in self._folders:
             key = hashlib.sha1(text.encode()).hexdigest()[:16]
             self._folders[text] = self.root / key
@@ -90,9 +94,7 @@ class ScoreCache:
         key_file = folder / "key.json"
         if not key_file.exists():
             folder.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(key_file, _canonical({"format": FORMAT_VERSION,
-                                                    "params": dict(params),
-                                                    "context": self.context}) + "\n")
+            atomic_write_text(key_file, self._key_text(params) + "\n")
         arr = np.asarray(scores, dtype=np.float32)
         atomic_write(self.path(params, log_id, index),
                      lambda f: np.save(f, arr, allow_pickle=False))

@@ -129,10 +129,9 @@ def run_suite(
     runs, rows = plan(suite, only, base_settings.rounds)
     lead = True
     # Donors of seed labels (same labeler, data): the given folders' runs, then this call's.
-    earlier: list[Path] = [run_dir for folder in seed_labels_from
-                           for run_dir in sorted(Path(folder).glob("*/state.json"))
-                           + sorted(Path(folder).glob("seed_*/*/state.json"))]
-    earlier = [p.parent for p in earlier]
+    earlier: list[Path] = [state.parent for folder in seed_labels_from
+                           for pattern in ("*/state.json", "seed_*/*/state.json")
+                           for state in sorted(Path(folder).glob(pattern))]
     for seed in seeds if seeds is not None else [None]:
         where = out if seed is None else seed_dir(out, seed)
         for run in runs:

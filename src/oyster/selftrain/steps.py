@@ -216,13 +216,19 @@ def refine_log_labels(source: Any, store: Any, log_id: str, options: RefineOptio
     box to be kept (:func:`min_frames_for_kept`).
     """
     prepared = _prepare_log(source, store, log_id, options)
-    tracks = None
-    if options.tracking:
-        from oyster.tracking import track_log
+    return _finish_log(log_id, prepared, _track([prepared], [log_id], options)[0], options)
 
-        tracks = track_log(prepared.boxes, prepared.poses, options.tracker, log_id=log_id,
-                           **dict(options.tracker_params))
-    return _finish_log(log_id, prepared, tracks, options)
+
+def _track(prepared: Sequence[RefinedLog], log_ids: Sequence[str], options: RefineOptions
+           ) -> list[Any]:
+    """The logs' tracks, all in one lock-step run (:func:`oyster.tracking.track_logs`); None
+    for each without tracking."""
+    if not options.tracking:
+        return [None] * len(prepared)
+    from oyster.tracking import track_logs
+
+    return track_logs([(p.boxes, p.poses) for p in prepared], options.tracker,
+                      log_ids=list(log_ids), **dict(options.tracker_params))
 
 
 def _prepare_log(source: Any, store: Any, log_id: str, options: RefineOptions) -> RefinedLog:
@@ -303,12 +309,7 @@ def refine_labels(source: Any, labels: str | os.PathLike[str], out: str | os.Pat
         for start in range(0, len(log_ids), LOGS_PER_TRACKING_BATCH):
             batch = log_ids[start:start + LOGS_PER_TRACKING_BATCH]
             prepared = [_prepare_log(source, src, log_id, options) for log_id in batch]
-            tracks: list[Any] = [None] * len(batch)
-            if options.tracking:
-                from oyster.tracking import track_logs
-
-                tracks = track_logs([(p.boxes, p.poses) for p in prepared], options.tracker,
-                                    log_ids=batch, **dict(options.tracker_params))
+            tracks = _track(prepared, batch, options)
             for log_id, prep, trk in zip(batch, prepared, tracks, strict=True):
                 result = _finish_log(log_id, prep, trk, options)
                 if dest is not None:
