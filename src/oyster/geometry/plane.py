@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import DataError
 
 
@@ -107,7 +108,7 @@ def fit_plane_ransac(
         inliers = np.abs(pts[:, 2] - plane_height(plane, pts)) <= threshold
         if inliers.sum() < 3:
             break
-        plane = lstsq_plane(pts[inliers])
+        plane = lstsq_plane(take_rows(pts, inliers))
     return plane
 
 

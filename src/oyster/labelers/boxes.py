@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.labelers.boxfit import fit_lshape_batch
 from oyster.structures import Boxes
 
@@ -53,7 +54,7 @@ def boxes_from_clusters(
     order = np.flatnonzero(valid)
     order = order[np.argsort(labels[order], kind="stable")]
     lab = labels[order]
-    pts = np.asarray(points, dtype=np.float64)[order]
+    pts = take_rows(np.asarray(points, dtype=np.float64), order)
     starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
     ids = lab[starts]
     top = np.full(k, -np.inf)
@@ -67,7 +68,8 @@ def boxes_from_clusters(
     fit = np.zeros(k, bool)
     fit[ids] = _may_pass(pts[:, :2], starts, min_area, max_size)
     sel = fit[lab]
-    bev = fit_lshape_batch(pts[sel, :2], lab[sel], k, criterion, heading_step)
+    bev = fit_lshape_batch(take_rows(pts[:, :2], sel), take_rows(lab, sel), k, criterion,
+                           heading_step)
     present = np.isfinite(bev[:, 0])
     bev, top, bottom = bev[present], top[present], bottom[present]
     if ground_height is not None and len(bev):

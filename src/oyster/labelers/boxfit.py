@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import DataError
 from oyster.geometry.transforms import wrap_angle
 
@@ -102,7 +103,7 @@ def fit_lshape_batch(
     else:
         order = np.flatnonzero(keep)
         order = order[np.argsort(labels[order], kind="stable")]
-        lab, p = labels[order], pts[order]
+        lab, p = labels[order], take_rows(pts, order)
     starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
     ids = lab[starts]
     counts = np.diff(np.append(starts, len(lab)))

@@ -37,6 +37,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from oyster._arrays import take_rows
 from oyster.labelers.grid import _linear_key, _lookup, _sorted_runs
 from oyster.labelers.neighbourhood import (
     Neighbourhood,
@@ -105,9 +106,10 @@ def _core_components(nb: Neighbourhood, core: np.ndarray, core_idx: np.ndarray) 
     node_of[own] = np.arange(n_nodes)
     # Cover edges, grouped by source node (so the sparse graph is built without sorting).
     covered = np.bitwise_or.reduceat(grid.cover[core_idx[order]], starts)  # (U,) bits
+    nbr_nodes = node_of[np.take(grid.nbr, own, axis=1)]  # (O, U) node at each offset, or -1
     targets, masks = [], []
     for o in range(1, len(grid.nbr)):
-        t = node_of[grid.nbr[o, own]]
+        t = nbr_nodes[o]
         targets.append(t)
         masks.append((covered & np.uint32(1 << o) != 0) & (t >= 0))
     comp = _components_grouped(n_nodes, targets, masks)
@@ -115,15 +117,15 @@ def _core_components(nb: Neighbourhood, core: np.ndarray, core_idx: np.ndarray) 
     rows = nb._row[core_idx]
     has = rows >= 0
     if has.any():
-        idx = nb.knn_idx[rows[has]]
-        ok = (nb.knn_dist[rows[has]] <= eps) & np.append(core, False)[idx]
+        idx = take_rows(nb.knn_idx, rows[has])
+        ok = (take_rows(nb.knn_dist, rows[has]) <= eps) & np.append(core, False)[idx]
         point_comp = np.full(len(nb.pts) + 1, -1, np.int64)
         point_comp[core_idx] = comp[node]
         a = np.repeat(comp[node[has]], ok.sum(axis=1))
         b = point_comp[idx[ok]]
         differ = a != b
         if differ.any():
-            comp = _components(n_nodes, a[differ], b[differ])[comp]
+            comp = _components(n_nodes, take_rows(a, differ), take_rows(b, differ))[comp]
     # Frontier blocks: a block holds 2^D cells; cells of blocks within one block of each other.
     dim = len(grid.dims)
     ijk = np.empty((dim, n_nodes), np.int64)
@@ -171,11 +173,11 @@ def _core_components(nb: Neighbourhood, core: np.ndarray, core_idx: np.ndarray) 
     point_comp = comp[node]
     if frontier.any():
         sel = np.flatnonzero(frontier[node])
-        pairs = cKDTree(nb.pts[core_idx[sel]]).query_pairs(eps, output_type="ndarray")
+        pairs = cKDTree(take_rows(nb.pts, core_idx[sel])).query_pairs(eps, output_type="ndarray")
         a, b = point_comp[sel[pairs[:, 0]]], point_comp[sel[pairs[:, 1]]]
         cross = a != b
         if cross.any():
-            point_comp = _components(n_nodes, a[cross], b[cross])[point_comp]
+            point_comp = _components(n_nodes, take_rows(a, cross), take_rows(b, cross))[point_comp]
     return point_comp
 
 
@@ -263,13 +265,24 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _renumber(labels: np.ndarray) -> np.ndarray:
     """Cluster ids renumbered 0..K-1 by first appearance; -1 stays -1."""
     out = labels.copy()
-    valid = labels >= 0
-    if not valid.any():
+    valid = np.flatnonzero(labels >= 0)
+    if len(valid) == 0:
         return out
-    ids, first = np.unique(labels[valid], return_index=True)
-    rank = np.empty(len(ids), np.int64)
-    rank[np.argsort(first, kind="stable")] = np.arange(len(ids))
-    out[valid] = rank[np.searchsorted(ids, labels[valid])]
+    lab = labels[valid]
+    top = int(lab.max()) + 1
+    if top > 4 * len(labels) + 1024:  # sparse ids: sort them instead of a table of every id
+        ids, first = np.unique(lab, return_index=True)
+        rank = np.empty(len(ids), np.int64)
+        rank[np.argsort(first, kind="stable")] = np.arange(len(ids))
+        out[valid] = rank[np.searchsorted(ids, lab)]
+        return out
+    # The first point of every id (a scatter-min, no sort of the points), then the ids ranked.
+    first = np.full(top, len(labels), np.int64)
+    np.minimum.at(first, lab, valid)
+    used = np.flatnonzero(first < len(labels))
+    rank = np.empty(top, np.int64)
+    rank[used[np.argsort(first[used], kind="stable")]] = np.arange(len(used))
+    out[valid] = rank[lab]
     return out
 
 

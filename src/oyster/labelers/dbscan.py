@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import ConfigError
 from oyster.labelers.boxes import boxes_from_clusters, empty_boxes
 from oyster.labelers.boxfit import CRITERIA
@@ -95,9 +96,9 @@ class DBSCANLabeler:
     def cluster_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, object]:
         """``(kept_points (M, 3) float64, labels (M,) int64, GroundFit)`` after crop and ground."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        pts = pts[self.region.contains(pts)]
+        pts = take_rows(pts, self.region.contains(pts))
         ground = fit_ground(pts, **self.ground_kwargs)
-        kept = pts[ground.non_ground]
+        kept = take_rows(pts, ground.non_ground)
         # The second pass reuses the first pass's neighbour searches (exact; see
         # Neighbourhood.subset): only points whose status the removed ground could change are
         # searched again.

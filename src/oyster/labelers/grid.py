@@ -145,7 +145,7 @@ class _Grid:
         sub.keys = self.keys[present]
         sub.cell = new_id[old]
         sub.count = np.bincount(sub.cell, minlength=n_new)
-        sub.nbr = new_id[self.nbr[:, present]]
+        sub.nbr = new_id[np.compress(present, self.nbr, axis=1)]
         sub.cover = self.cover[keep]
         return sub
 
@@ -153,19 +153,37 @@ class _Grid:
         """``(N,) int32``: points in the cells that each point covers (its own cell included), a
         lower bound of its number of points within eps."""
         count = np.append(self.count, 0).astype(np.int32)  # count[-1] = 0: no cell
-        bound = count[self.cell]  # the own cell is always covered
-        n_off = len(self.nbr)
-        for o in range(1, self.n_faces + 1):  # faces: each covered for ~35% of the points
-            idx = np.flatnonzero(self.cover & np.uint32(1 << o))
-            bound[idx] += count[self.nbr[o, self.cell[idx]]]
-        if n_off > self.n_faces + 1:  # edges: rarely covered (~2% each), so select once
-            edge_bits = np.uint32(((1 << n_off) - 1) & ~((1 << (self.n_faces + 1)) - 1))
-            some = np.flatnonzero(self.cover & edge_bits)
-            bits, cells = self.cover[some], self.cell[some]
-            for o in range(self.n_faces + 1, n_off):
-                hit = np.flatnonzero(bits & np.uint32(1 << o))
-                bound[some[hit]] += count[self.nbr[o, cells[hit]]]
+        nf, n_off = self.n_faces, len(self.nbr)
+        bits = self.cover.view(np.int32)  # at most 19 bits: the same bits, signed
+        # Contiguous passes, no selection: per point, the counts of its own and its face cells
+        # (np.take along axis 1 is ~3x faster than fancy indexing there), each face's added where
+        # its cover bit is set (bit * count).
+        counts = np.take(count[self.nbr[:nf + 1]], self.cell, axis=1)  # (1 + faces, N)
+        bound = counts[0]  # the own cell is always covered
+        term = np.empty_like(bound)
+        for o in range(1, nf + 1):  # faces: each covered for ~35% of the points
+            _add_if_bit(bound, bits, o, counts[o], term)
+        if n_off > nf + 1:  # edges: rarely covered (~2% each), so the points with any, once
+            edge_bits = np.int32(((1 << n_off) - 1) & ~((1 << (nf + 1)) - 1))
+            some = np.flatnonzero(bits & edge_bits)
+            some_bits = bits[some]
+            counts = np.take(count[self.nbr[nf + 1:]], self.cell[some], axis=1)  # (edges, S)
+            extra = np.zeros(len(some), np.int32)
+            term = np.empty_like(extra)
+            for e, o in enumerate(range(nf + 1, n_off)):
+                _add_if_bit(extra, some_bits, o, counts[e], term)
+            bound[some] += extra
         return bound
+
+
+def _add_if_bit(total: np.ndarray, bits: np.ndarray, bit: int, value: np.ndarray,
+                term: np.ndarray) -> None:
+    """``total += value`` where bit ``bit`` of ``bits`` is set (int32 arrays, in place; ``term``
+    is scratch space of the same shape)."""
+    np.right_shift(bits, bit, out=term)
+    np.bitwise_and(term, 1, out=term)
+    np.multiply(term, value, out=term)
+    total += term
 
 
 def _linear_key(ijk: np.ndarray, dims: np.ndarray) -> np.ndarray:

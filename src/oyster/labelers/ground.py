@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import DataError
 
 # The plane maths lives in geometry; re-exported here, where the labeler recipe uses it.
@@ -100,7 +101,7 @@ def fit_ground(
         return GroundFit(empty, np.zeros(3), empty)
     first = neighbourhood(pts, eps, min_samples)
     non_noise = first.non_noise()
-    base = pts[non_noise] if non_noise.sum() >= 3 else pts
+    base = take_rows(pts, non_noise) if non_noise.sum() >= 3 else pts
     if len(base) < 3:
         plane = np.array([0.0, 0.0, float(base[:, 2].min())])
     else:
@@ -108,7 +109,7 @@ def fit_ground(
         plane = fit_plane_ransac(cand, ransac_trials, ransac_threshold, rng=seed)
         # Round 2 on the candidates not above the first plane: objects' lowest parts, curbs and
         # low vegetation that pulled the first fit up are gone.
-        below = cand[cand[:, 2] <= plane_height(plane, cand)]
+        below = take_rows(cand, cand[:, 2] <= plane_height(plane, cand))
         if len(below) < min(min_points, len(cand)):
             below = cand[np.argsort(cand[:, 2] - plane_height(plane, cand))[:min_points]]
         if len(below) >= 3:
@@ -129,7 +130,7 @@ def _candidates(base: np.ndarray, percentile: float, min_points: int) -> np.ndar
     low = np.flatnonzero(z <= np.percentile(z, percentile))
     if len(low) < min_points:
         low = np.argsort(z, kind="stable")[:min_points]
-    return base[low[np.argsort(z[low], kind="stable")]]
+    return take_rows(base, low[np.argsort(z[low], kind="stable")])
 
 
 def remove_ground(points: np.ndarray, **kwargs: float) -> np.ndarray:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from oyster._arrays import take_rows
 from oyster.errors import DataError
 from oyster.labelers.grid import _Grid
 
@@ -111,7 +112,7 @@ class Neighbourhood:
         # Queries in cell order (neighbouring queries walk the same tree nodes).
         idx = self._order[np.sort(self._rank[idx])]
         # The bound is widened by a hair and the inclusive test done on the returned distance.
-        dist, nidx = self._tree.query(self.pts[idx], k=self.min_samples,
+        dist, nidx = self._tree.query(take_rows(self.pts, idx), k=self.min_samples,
                                       distance_upper_bound=self.eps * (1 + 1e-9))
         dist = dist.reshape(len(idx), -1)
         nidx = self._order_missing[nidx.reshape(len(idx), -1)]
@@ -122,7 +123,7 @@ class Neighbourhood:
         """The k-D tree over the points in cell order (spatially coherent memory: faster to build
         and query), with the maps between the two orders."""
         order = self.grid.order if self.grid.order is not None else np.argsort(self.cell)
-        self._tree = _kd_tree(self.pts[order])
+        self._tree = _kd_tree(take_rows(self.pts, order))
         self._order = order
         self._order_missing = np.append(order, len(self.pts))  # tree index (n = missing) -> point
         self._rank = np.empty(len(order), np.int64)
@@ -142,16 +143,17 @@ class Neighbourhood:
         new_index = new_index[parent._order_missing]  # parent tree index -> own index (m)
         kq = k + (k + 1) // 2
         while len(idx) and kq <= min(8 * k, len(parent.pts)):
-            dist, nidx = parent._tree.query(parent.pts[keep[idx]], k=kq,
+            dist, nidx = parent._tree.query(take_rows(parent.pts, keep[idx]), k=kq,
                                             distance_upper_bound=self.eps * (1 + 1e-9))
             sub = new_index[nidx]  # m for removed points and missing neighbours
             ok = (sub < m) & (dist <= self.eps)
             n_ok = ok.sum(axis=1)
             done = (n_ok >= k) | (dist[:, -1] > self.eps)
             rows = np.flatnonzero(done)
-            first = np.argsort(~ok[rows], axis=1, kind="stable")[:, :k]  # kept ones, nearest first
-            d = np.take_along_axis(np.where(ok[rows], dist[rows], np.inf), first, axis=1)
-            i = np.take_along_axis(sub[rows], first, axis=1)
+            ok_r = take_rows(ok, rows)
+            first = np.argsort(~ok_r, axis=1, kind="stable")[:, :k]  # kept ones, nearest first
+            d = np.take_along_axis(np.where(ok_r, take_rows(dist, rows), np.inf), first, axis=1)
+            i = np.take_along_axis(take_rows(sub, rows), first, axis=1)
             i[~np.isfinite(d)] = m
             self.status[idx[rows]] = n_ok[rows] >= k
             self._add_lists(idx[rows], d, i)
@@ -190,8 +192,8 @@ class Neighbourhood:
         rest = np.flatnonzero(~mask)
         for _ in range(2):
             rows = self._row[rest]
-            idx = self.knn_idx[rows]
-            within = self.knn_dist[rows] <= self.eps
+            idx = take_rows(self.knn_idx, rows)
+            within = take_rows(self.knn_dist, rows) <= self.eps
             status = np.append(self.status, 0)[idx]
             hit = (within & (status == 1)).any(axis=1)
             open_ = within & (status < 0) & ~hit[:, None]
@@ -219,29 +221,29 @@ class Neighbourhood:
         grid = self.grid.restrict(keep) if (self.grid is not None and m) else None
         new_index = np.full(n + 1, m, np.int64)  # old index (n = "missing") -> new index (m)
         new_index[keep] = np.arange(m)
-        sub = Neighbourhood(self.pts[keep], self.eps, self.min_samples, grid=grid,
+        sub = Neighbourhood(take_rows(self.pts, keep), self.eps, self.min_samples, grid=grid,
                             parent=(self, keep, new_index))
         if m == 0 or len(self.sparse) == 0:
             return sub
         rows = self._row[keep]
         mine = np.flatnonzero((rows >= 0) & (sub.status < 0))
         rows = rows[mine]
-        idx = new_index[self.knn_idx[rows]]
+        idx = new_index[take_rows(self.knn_idx, rows)]
         dropped = idx == m  # removed (or missing) neighbours
         any_dropped = dropped.any(axis=1)
         was_core = self.status[keep[mine]] == 1
         still_core = was_core & ~any_dropped
-        reuse = ~was_core | still_core
-        mine, idx, rows = mine[reuse], idx[reuse], rows[reuse]
-        dist = self.knn_dist[rows]
+        reuse = np.flatnonzero(~was_core | still_core)
+        mine, idx, rows = mine[reuse], take_rows(idx, reuse), rows[reuse]
+        dist = take_rows(self.knn_dist, rows)
         # Dropped neighbours move to the end (dist inf, index m); the order, nearest first, is
         # kept. Only rows that lost a neighbour are touched.
         fix = np.flatnonzero(any_dropped[reuse])
         if len(fix):
-            d = np.where(dropped[reuse][fix], np.inf, dist[fix])
+            d = np.where(take_rows(dropped, reuse[fix]), np.inf, take_rows(dist, fix))
             order = np.argsort(d, axis=1, kind="stable")
             dist[fix] = np.take_along_axis(d, order, axis=1)
-            idx[fix] = np.take_along_axis(idx[fix], order, axis=1)
+            idx[fix] = np.take_along_axis(take_rows(idx, fix), order, axis=1)
         sub.status[mine] = still_core[reuse]
         sub._add_lists(mine, dist, idx)
         return sub
@@ -255,8 +257,8 @@ class Neighbourhood:
         rows = np.flatnonzero(~core[self.sparse])
         if len(rows) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        idx = self.knn_idx[rows]
-        is_core = (self.knn_dist[rows] <= self.eps) & core[idx]  # missing: dist = inf
+        idx = take_rows(self.knn_idx, rows)
+        is_core = (take_rows(self.knn_dist, rows) <= self.eps) & core[idx]  # missing: dist = inf
         has = is_core.any(axis=1)
         first = np.argmax(is_core, axis=1)  # k-NN lists are sorted by distance: nearest core
         return self.sparse[rows[has]], idx[has, first[has]]

@@ -1,0 +1,34 @@
+"""``oyster._arrays.take_rows``: the rows fancy indexing gives, faster."""
+
+import numpy as np
+import pytest
+
+from oyster._arrays import take_rows
+
+
+@pytest.mark.parametrize("shape", [(0, 3), (1, 3), (7, 3), (50, 8), (20,), (6, 2, 2)])
+def test_equals_fancy_indexing_for_masks_and_indices(shape):
+    rng = np.random.default_rng(len(shape) * 100 + shape[0])
+    a = rng.normal(size=shape)
+    mask = rng.random(shape[0]) < 0.5
+    idx = rng.integers(-shape[0], shape[0], size=2 * shape[0]) if shape[0] else \
+        np.zeros(0, np.int64)
+    for index in (mask, np.flatnonzero(mask), idx, np.sort(idx)):
+        got = take_rows(a, index)
+        assert got.dtype == a.dtype
+        np.testing.assert_array_equal(got, a[index])
+
+
+def test_result_is_a_copy():
+    a = np.arange(12.0).reshape(4, 3)
+    got = take_rows(a, np.array([True, False, True, False]))
+    got[:] = -1
+    assert a.min() == 0.0
+
+
+def test_bad_mask_length_and_out_of_range_index_raise():
+    a = np.zeros((4, 3))
+    with pytest.raises(IndexError, match="boolean index of shape"):
+        take_rows(a, np.array([True, False, True]))
+    with pytest.raises(IndexError):
+        take_rows(a, np.array([4]))
