@@ -14,6 +14,7 @@ boxes matched to ground truth (``box/abs_dl``, ``box/l_lt_w``, …:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -106,3 +107,35 @@ def evaluate_store(
     if sizes is not None:
         out.update(sizes.compute())
     return out
+
+
+def round_pictures(out: Path, jobs: Sequence[tuple[str, str, Path]], source: Any, k: int,
+                   per_job: int, region: Region, score_threshold: float) -> None:
+    """BEV pictures (PNG) of ``per_job`` evenly spread frames per job into the folder ``out``.
+
+    Args:
+        jobs: ``(what, log_id, store_dir)``: a title word (``"val detections"``: only boxes
+            scoring >= ``score_threshold`` are drawn; ``"labels"``), the log and its label store.
+            A job whose store lacks the log is skipped.
+        source: the data source (points and ground truth of the frames).
+        k: the round (in the titles).
+    """
+    from oyster.labelstore import LabelStore
+    from oyster.viz import bev_figure, save_figure
+
+    for what, log_id, store_dir in jobs:
+        store = LabelStore(store_dir)
+        if not store.has(log_id):
+            continue
+        indices = store.info(log_id).frame_indices.tolist()
+        per_frame = dict(zip(indices, store.read(log_id), strict=True))
+        picks = np.unique(np.linspace(0, len(indices) - 1, per_job).round().astype(int))
+        for p in picks:
+            i = indices[int(p)]
+            frame = source.frame(log_id, i)
+            dets = per_frame[i]
+            if what == "val detections" and len(dets):
+                dets = dets[dets.score >= score_threshold]
+            fig = bev_figure(frame.points, detections=dets, ground_truth=frame.gt, region=region,
+                             title=f"round {k} {what}: {log_id} frame {i}")
+            save_figure(fig, out / f"{what.replace(' ', '_')}_{log_id}_{i:04d}.png", dpi=80)

@@ -39,8 +39,6 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from oyster.errors import ConfigError, DataError
 from oyster.selftrain import steps
 from oyster.selftrain.config import full_config, get_path, instantiate_cli, resolve_config
@@ -476,11 +474,11 @@ class SelfTrainingLoop:
         atomic_write_json(rd.metrics(k), metrics)
 
     def _pictures(self, k: int, out: Path, detector: bool) -> None:
-        from oyster.labelstore import LabelStore
-        from oyster.viz import bev_figure, save_figure
+        """BEV pictures of round ``k``: the first validation log's detections, the first
+        training log's labels (:func:`~oyster.selftrain.evaluate.round_pictures`)."""
+        from oyster.selftrain.evaluate import round_pictures
 
         rd = self.run_dir
-        n = self.settings.bev_pictures
         jobs: list[tuple[str, str, Path]] = []
         val_logs = self.split_logs(self.val_split)
         train_logs = self.split_logs(self.train_split)
@@ -488,20 +486,5 @@ class SelfTrainingLoop:
             jobs.append(("val detections", val_logs[0], rd.round_dir(k) / "val_detections"))
         if train_logs:
             jobs.append(("labels", train_logs[0], rd.labels(k)))
-        for what, log_id, store_dir in jobs:
-            store = LabelStore(store_dir)
-            if not store.has(log_id):
-                continue
-            indices = store.info(log_id).frame_indices.tolist()
-            per_frame = dict(zip(indices, store.read(log_id), strict=True))
-            picks = np.unique(np.linspace(0, len(indices) - 1, n).round().astype(int))
-            for p in picks:
-                i = indices[int(p)]
-                frame = self.source.frame(log_id, i)
-                dets = per_frame[i]
-                if what == "val detections" and len(dets):
-                    dets = dets[dets.score >= self.settings.score_threshold]
-                fig = bev_figure(frame.points, detections=dets, ground_truth=frame.gt,
-                                 region=self.grid_region,
-                                 title=f"round {k} {what}: {log_id} frame {i}")
-                save_figure(fig, out / f"{what.replace(' ', '_')}_{log_id}_{i:04d}.png", dpi=80)
+        round_pictures(out, jobs, self.source, k, self.settings.bev_pictures,
+                       self.grid_region, self.settings.score_threshold)
