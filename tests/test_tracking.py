@@ -294,10 +294,13 @@ def _greedy_reference(dist, priority, gate):
     return out
 
 
+@pytest.mark.parametrize("loop_pairs", [0, 10**9], ids=["vectorised-first", "loop-only"])
 @pytest.mark.parametrize("seed", range(40))
-def test_greedy_distance_match_equals_sequential_loop(seed):
+def test_greedy_distance_match_equals_sequential_loop(seed, loop_pairs, monkeypatch):
+    # both paths of the matcher: uncontested tracklets resolved vectorised, or every pair walked
+    monkeypatch.setattr("oyster.tracking.matching.LOOP_PAIRS", loop_pairs)
     rng = np.random.default_rng(seed)
-    k, d = rng.integers(0, 9, 2)
+    k, d = rng.integers(0, 9, 2) if seed < 30 else rng.integers(10, 30, 2)
     # few distinct values so that many tracklets want the same detection
     dist = rng.integers(0, 8, (k, d)).astype(float) + rng.uniform(0, 1e-3, (k, d))
     priority = rng.permutation(k)

@@ -105,56 +105,11 @@ class Boxes:
     __slots__ = ("_cols",)
 
     def __init__(self, columns: Mapping[str, Any], context: str = "") -> None:
-        cols: dict[str, np.ndarray] = {}
         where = f" ({context})" if context else ""
         missing = [c for c in BEV_COLUMNS if c not in columns]
         if missing:
             raise DataError(f"Boxes{where}: missing required column(s) {missing}")
-        unknown = [c for c in columns if c not in ALL_COLUMNS]
-        if unknown:
-            raise DataError(
-                f"Boxes{where}: unknown column(s) {unknown}; known columns are {list(ALL_COLUMNS)}"
-            )
-        n = None
-        for name in ALL_COLUMNS:
-            if name not in columns or columns[name] is None:
-                continue
-            dtype = np.float32 if name in BEV_COLUMNS else OPTIONAL_COLUMNS[name]
-            arr = _as_array(columns[name], dtype)
-            if arr.ndim == 0:
-                if n is None and name in BEV_COLUMNS:
-                    arr = arr.reshape(1)
-                else:
-                    arr = np.full(n if n is not None else 1, arr.item(), dtype=dtype)
-            if arr.ndim != 1:
-                raise DataError(f"Boxes{where}: column {name!r} must be 1-D, got shape {arr.shape}")
-            if n is None:
-                n = len(arr)
-            elif len(arr) != n:
-                raise DataError(
-                    f"Boxes{where}: column {name!r} has {len(arr)} rows, expected {n}"
-                )
-            cols[name] = arr
-        assert n is not None
-        for name in ("x", "y", "l", "w", "yaw", "z", "h", "score", "consistency"):
-            if name in cols and not np.all(np.isfinite(cols[name])):
-                bad = int(np.flatnonzero(~np.isfinite(cols[name]))[0])
-                raise DataError(
-                    f"Boxes{where}: column {name!r} has a non-finite value at row {bad}"
-                )
-        for name in ("l", "w", "h"):
-            if name in cols and np.any(cols[name] <= 0):
-                bad = int(np.flatnonzero(cols[name] <= 0)[0])
-                raise DataError(
-                    f"Boxes{where}: column {name!r} must be > 0 (metres), got "
-                    f"{cols[name][bad]} at row {bad}"
-                )
-        if "score" in cols and np.any((cols["score"] < 0) | (cols["score"] > 1)):
-            bad = int(np.flatnonzero((cols["score"] < 0) | (cols["score"] > 1))[0])
-            raise DataError(
-                f"Boxes{where}: column 'score' must be in [0, 1], got {cols['score'][bad]} "
-                f"at row {bad}"
-            )
+        cols = _checked_columns(columns, where)
         # Wrapped in float32 arithmetic: a float32 -pi (slightly below the real -pi) then stays -pi
         # instead of wrapping to just under +pi.
         cols["yaw"] = wrap_angle(cols["yaw"]).astype(np.float32)
@@ -272,16 +227,27 @@ class Boxes:
         return out
 
     def with_columns(self, **columns: Any) -> Boxes:
-        """A copy with columns added or replaced (``None`` removes an optional column)."""
+        """A copy with columns added or replaced (``None`` removes an optional column).
+
+        Only the given columns are checked (the others are this set's own, checked already):
+        the tracker attaches ``track_id`` and ``consistency`` to every frame this way.
+        """
         cols = dict(self._cols)
+        new: dict[str, Any] = {}
         for c, v in columns.items():
             if v is None:
                 if c in BEV_COLUMNS:
                     raise DataError(f"cannot remove required column {c!r}")
                 cols.pop(c, None)
             else:
-                cols[c] = v
-        return Boxes(cols)
+                new[c] = v
+        if any(c in BEV_COLUMNS for c in new):
+            cols.update(new)
+            return Boxes(cols)
+        cols.update(_checked_columns(new, "", n=len(self)))
+        out = object.__new__(Boxes)
+        out._cols = {c: cols[c] for c in ALL_COLUMNS if c in cols}  # the constructor's order
+        return out
 
     def with_bev(self, bev: Any) -> Boxes:
         """A copy with the five BEV columns replaced by an ``(N, 5)`` array."""
@@ -348,6 +314,59 @@ _FILL: dict[str, Any] = {
 def _default_column(name: str, n: int) -> np.ndarray:
     """``(n,)`` fill values of an optional column missing from one part of a concatenation."""
     return np.full(n, _FILL[name], dtype=OPTIONAL_COLUMNS[name])
+
+
+def _checked_columns(columns: Mapping[str, Any], where: str,
+                     n: int | None = None) -> dict[str, np.ndarray]:
+    """``columns`` as 1-D arrays of their dtypes (in :data:`ALL_COLUMNS` order), all of ``n`` rows
+    (None: the first column's), with finite values, positive sizes and scores in [0, 1]; a
+    :class:`DataError` naming ``where`` and the row otherwise. A scalar optional column is
+    broadcast to ``n`` rows."""
+    unknown = [c for c in columns if c not in ALL_COLUMNS]
+    if unknown:
+        raise DataError(
+            f"Boxes{where}: unknown column(s) {unknown}; known columns are {list(ALL_COLUMNS)}"
+        )
+    cols: dict[str, np.ndarray] = {}
+    for name in ALL_COLUMNS:
+        if name not in columns or columns[name] is None:
+            continue
+        dtype = np.float32 if name in BEV_COLUMNS else OPTIONAL_COLUMNS[name]
+        arr = _as_array(columns[name], dtype)
+        if arr.ndim == 0:
+            if n is None and name in BEV_COLUMNS:
+                arr = arr.reshape(1)
+            else:
+                arr = np.full(n if n is not None else 1, arr.item(), dtype=dtype)
+        if arr.ndim != 1:
+            raise DataError(f"Boxes{where}: column {name!r} must be 1-D, got shape {arr.shape}")
+        if n is None:
+            n = len(arr)
+        elif len(arr) != n:
+            raise DataError(
+                f"Boxes{where}: column {name!r} has {len(arr)} rows, expected {n}"
+            )
+        cols[name] = arr
+    for name in ("x", "y", "l", "w", "yaw", "z", "h", "score", "consistency"):
+        if name in cols and not np.all(np.isfinite(cols[name])):
+            bad = int(np.flatnonzero(~np.isfinite(cols[name]))[0])
+            raise DataError(
+                f"Boxes{where}: column {name!r} has a non-finite value at row {bad}"
+            )
+    for name in ("l", "w", "h"):
+        if name in cols and np.any(cols[name] <= 0):
+            bad = int(np.flatnonzero(cols[name] <= 0)[0])
+            raise DataError(
+                f"Boxes{where}: column {name!r} must be > 0 (metres), got "
+                f"{cols[name][bad]} at row {bad}"
+            )
+    if "score" in cols and np.any((cols["score"] < 0) | (cols["score"] > 1)):
+        bad = int(np.flatnonzero((cols["score"] < 0) | (cols["score"] > 1))[0])
+        raise DataError(
+            f"Boxes{where}: column 'score' must be in [0, 1], got {cols['score'][bad]} "
+            f"at row {bad}"
+        )
+    return cols
 
 
 def _as_array(value: Any, dtype: Any) -> np.ndarray:

@@ -84,10 +84,14 @@ def _sweep_pairs(a: np.ndarray, b: np.ndarray, radius: float,
     return rows[keep], cols[keep], dist[keep]
 
 
-def _group_shift(xa: np.ndarray, xb: np.ndarray, radius: float) -> float:
+def _group_shift(xa: np.ndarray, xb: np.ndarray | None, radius: float) -> float:
     """Shift of the sweep key per group, metres: beyond 2 max |x| + 4 radius, so that a window of
-    one group (``|Δkey| <= radius``, widened a little) never holds a point of another."""
-    return 2.0 * max(float(np.abs(xa).max()), float(np.abs(xb).max())) + 4.0 * radius + 1.0
+    one group (``|Δkey| <= radius``, widened a little) never holds a point of another. ``xb``
+    None: the points ``xa`` against themselves."""
+    reach = float(np.abs(xa).max())
+    if xb is not None:
+        reach = max(reach, float(np.abs(xb).max()))
+    return 2.0 * reach + 4.0 * radius + 1.0
 
 
 def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = None
@@ -168,7 +172,7 @@ def _pairs_within_xy(x: np.ndarray, y: np.ndarray, reach: np.ndarray, groups: np
         if groups is None:
             key, win = x, radius
         else:  # one sweep for every group, as in _sweep_pairs
-            key = x + _group_shift(x, x, radius) * groups
+            key = x + _group_shift(x, None, radius) * groups
             win = radius * (1.0 + 1e-9) + 1e-9
         order = key.argsort(kind="stable")
         ks = key[order]

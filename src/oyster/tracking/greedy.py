@@ -36,6 +36,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import ConfigError
 from oyster.registry import TRACKERS
 from oyster.tracking.candidates import DENSE_PAIRS as DENSE_PAIRS
@@ -206,6 +207,38 @@ class _Lockstep:
         self.separable = tracker.matcher in SEPARABLE_MATCHERS
         # w(n) of the confidence update for every length a tracklet can reach (n <= steps)
         self.weights = tracker._weight(np.arange(self.steps + 2))
+        self._stack_detections()
+
+    def _stack_detections(self) -> None:
+        """Every position's detections, once for the whole run: per position the active groups'
+        detections one after the other, then one sentinel row, in one array, with each row's
+        group and index within its group (-1 for the sentinel). A step then slices them instead
+        of concatenating per group (fewer numpy calls per step)."""
+        blocks: list[np.ndarray] = []
+        groups: list[int] = []
+        counts: list[int] = []
+        self._det_start: list[list[int]] = []  # per position: the groups' starts and the end
+        self._det_offset = [0]  # per position: its first row in the stacked arrays
+        for pos in range(self.steps):
+            starts = [0]
+            for g, t in enumerate(self.lengths):
+                if pos < t:
+                    d = np.asarray(self.seqs[g][pos], dtype=np.float64).reshape(-1, 5)
+                    blocks.append(d)
+                    groups.append(g)
+                    counts.append(len(d))
+                    starts.append(starts[-1] + len(d))
+            blocks.append(np.zeros((1, 5)))  # sentinel
+            groups.append(-1)
+            counts.append(1)
+            self._det_start.append(starts)
+            self._det_offset.append(self._det_offset[-1] + starts[-1] + 1)
+        counts_a = np.asarray(counts, np.int64)
+        self._det_all = np.concatenate(blocks) if blocks else np.zeros((0, 5))
+        self._grp_all = np.repeat(np.asarray(groups, np.int64), counts_a)
+        first = np.repeat(np.cumsum(counts_a) - counts_a, counts_a)
+        self._local_all = np.arange(len(self._grp_all)) - first
+        self._local_all[self._grp_all < 0] = -1
 
     def step(self, pos: int) -> None:
         """Forecast, match, update, end weak tracklets and run NMS for position ``pos``."""
@@ -214,19 +247,14 @@ class _Lockstep:
         if any(t == pos for t in self.lengths):  # a sequence has ended: drop its tracklets
             live = np.isin(self.i[:, _GRP], active)
             self.f, self.i = self.f[live], self.i[live]
-        dets = [np.asarray(self.seqs[g][pos], dtype=np.float64).reshape(-1, 5) for g in active]
-        det_start = [0]
-        for d in dets:
-            det_start.append(det_start[-1] + len(d))
+        # the groups' detections one after the other; group and index within it (stacked once)
+        det_start = self._det_start[pos]
+        o0 = self._det_offset[pos]
+        n_det = det_start[-1]
+        det = self._det_all[o0:o0 + n_det]
         single = len(active) == 1
-        if single:
-            det, det_grp = dets[0], None
-        else:  # the groups' detections one after the other; group and index within it
-            det = np.concatenate(dets)
-            counts = [len(d) for d in dets]
-            det_grp = np.asarray(active).repeat(counts)
-            det_local = np.concatenate([np.arange(c) for c in counts] + [[-1]])
-        n_det = len(det)
+        det_grp = None if single else self._grp_all[o0:o0 + n_det]
+        det_local = self._local_all[o0:o0 + n_det + 1]  # ends with the sentinel's -1
         f, iv = self.f, self.i
         k = len(f)
         grp = iv[:, _GRP]
@@ -350,10 +378,17 @@ class _Lockstep:
         last = np.full((len(self.seqs), int(self.next_id.max(initial=0))), -1, np.int64)
         np.maximum.at(last, (grp[hit], tid[hit]), step[hit])
         keep = step <= last[grp, tid]
-        rec_f, rec_i = rec_f[keep], rec_i[keep]
-        # by group, then id, then ascending frame index (also for a backward pass)
-        order = np.lexsort((rec_i[:, _FRAME], rec_i[:, _ID], rec_i[:, _GRP]))
-        rec_f, rec_i = rec_f[order], rec_i[order]
+        rec_f, rec_i = take_rows(rec_f, keep), take_rows(rec_i, keep)
+        # by group, then id, then ascending frame index (also for a backward pass), as one int64
+        # key: one argsort instead of a three-key lexsort
+        frame = rec_i[:, _FRAME]
+        f0 = int(frame.min(initial=0))
+        key = rec_i[:, _GRP] * (int(self.next_id.max(initial=0)) + 1)
+        key += rec_i[:, _ID]
+        key *= int(frame.max(initial=0)) - f0 + 1
+        key += frame - f0
+        order = np.argsort(key, kind="stable")
+        rec_f, rec_i = take_rows(rec_f, order), take_rows(rec_i, order)
         bounds = np.searchsorted(rec_i[:, _GRP], np.arange(len(self.seqs) + 1))
         return [
             TrackingResult(self.out_m[g], self.out_id[g],

@@ -33,6 +33,13 @@ from oyster.errors import ConfigError
 Matcher = Callable[[np.ndarray, np.ndarray, np.ndarray, tuple[int, int], np.ndarray], np.ndarray]
 
 
+#: Up to this many candidate pairs the greedy matcher walks all of them in one Python loop (a few
+#: numpy calls); beyond it, the tracklets no other tracklet competes with are resolved vectorised
+#: first and only the contested ones walked. Both give the sequential greedy's answer (measured:
+#: the walk alone is as fast up to ~300 pairs, the lock-step tracker's ~25 to ~300 per step).
+LOOP_PAIRS = 512
+
+
 def dense_pairs(dist: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate pairs ``(rows, cols, dist)`` of a ``(K, D)`` distance matrix within the gate."""
     rows, cols = np.nonzero(np.asarray(dist) <= max_distance)
@@ -48,41 +55,46 @@ def greedy_distance_match(rows: np.ndarray, cols: np.ndarray, dist: np.ndarray,
     the closest distance is greater than 5.0 m, the tracklet has no match"), made one-to-one: a
     detection already taken by a tracklet earlier in the order is not available to later ones.
 
-    The result equals the one-tracklet-at-a-time loop. Tracklets none of whose candidates is wanted
-    by another tracklet are resolved at once (vectorised: they cannot interfere with anybody); only
-    the tracklets that share a candidate detection go through the sequential loop, which is a
-    plain loop over their few candidate pairs.
+    The result equals the one-tracklet-at-a-time loop: the candidate pairs, sorted by tracklet
+    priority, then distance, then detection index, are walked once, a pair taken when both its
+    tracklet and its detection are still free. With more than :data:`LOOP_PAIRS` pairs the
+    tracklets none of whose candidates is wanted by another tracklet are first resolved at once
+    (vectorised: they cannot interfere with anybody), and only the pairs of the others are walked.
     """
     k, d = shape
     out = np.full(k, -1, dtype=np.int64)
     if len(rows) == 0:
         return out
-    wanted = np.bincount(cols, minlength=d)
-    contested = np.bincount(rows, weights=wanted[cols] >= 2, minlength=k) > 0
-    # uncontested tracklets: nearest candidate (ties: lower detection index)
-    free = ~contested[rows]
-    fr, fc, fd = rows[free], cols[free], dist[free]
-    if len(fr):
-        order = np.lexsort((fc, fd, fr))
-        fr, fc = fr[order], fc[order]
-        first = np.empty(len(fr), bool)
-        first[0] = True
-        np.not_equal(fr[1:], fr[:-1], out=first[1:])
-        out[fr[first]] = fc[first]
-    if contested.any():
-        rank = np.empty(k, dtype=np.int64)
-        rank[priority] = np.arange(k)
+    hr, hc, hd = rows, cols, dist
+    if len(rows) > LOOP_PAIRS:
+        wanted = np.bincount(cols, minlength=d)
+        contested = np.bincount(rows, weights=wanted[cols] >= 2, minlength=k) > 0
+        # uncontested tracklets: nearest candidate (ties: lower detection index)
+        free = ~contested[rows]
+        fr, fc, fd = rows[free], cols[free], dist[free]
+        if len(fr):
+            order = np.lexsort((fc, fd, fr))
+            fr, fc = fr[order], fc[order]
+            first = np.empty(len(fr), bool)
+            first[0] = True
+            np.not_equal(fr[1:], fr[:-1], out=first[1:])
+            out[fr[first]] = fc[first]
+        if not contested.any():
+            return out
         hard = ~free
         hr, hc, hd = rows[hard], cols[hard], dist[hard]
-        order = np.lexsort((hc, hd, rank[hr]))  # by priority, then distance, then detection
-        done: set[int] = set()
-        taken: set[int] = set()
-        for r, c in zip(hr[order].tolist(), hc[order].tolist(), strict=True):
-            if r in done or c in taken:
-                continue
-            out[r] = c
-            done.add(r)
-            taken.add(c)
+    # the sequential walk: pairs by tracklet priority, then distance, then detection index
+    rank = np.empty(k, dtype=np.int64)
+    rank[priority] = np.arange(k)
+    order = np.lexsort((hc, hd, rank[hr]))
+    done: set[int] = set()
+    taken: set[int] = set()
+    for r, c in zip(hr[order].tolist(), hc[order].tolist(), strict=True):
+        if r in done or c in taken:
+            continue
+        out[r] = c
+        done.add(r)
+        taken.add(c)
     return out
 
 
