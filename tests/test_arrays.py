@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from oyster._arrays import take_rows
+from oyster._arrays import sorted_unique, take_rows
 
 
 @pytest.mark.parametrize("shape", [(0, 3), (1, 3), (7, 3), (50, 8), (20,), (6, 2, 2)])
@@ -32,3 +32,13 @@ def test_bad_mask_length_and_out_of_range_index_raise():
         take_rows(a, np.array([True, False, True]))
     with pytest.raises(IndexError):
         take_rows(a, np.array([4]))
+
+
+@pytest.mark.parametrize("dtype", [np.int64, np.int32, np.float64])
+def test_sorted_unique_equals_np_unique(dtype):
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 5, 1000):
+        values = rng.integers(-50, 50, n).astype(dtype)
+        got = sorted_unique(values)
+        assert got.dtype == values.dtype
+        np.testing.assert_array_equal(got, np.unique(values))

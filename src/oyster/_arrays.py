@@ -1,10 +1,12 @@
-"""Row selection for the hot numpy paths (labelers, plane fits).
+"""Array helpers for the hot numpy paths (labelers, plane fits, voxelisation).
 
-``take_rows(a, index)`` is ``a[index]`` along the first axis for a 1-D boolean mask or integer
-index. On numpy 2.x fancy indexing of the rows of a 2-D array, and boolean masks on any array,
-go through a slow generic path: ``np.take`` / ``np.compress`` give the same rows 3-5x faster
-(48k x 3 float64 points: a boolean mask 1.3 ms vs 0.22 ms, an integer index 0.73 vs 0.19 ms).
-A labeler selects such rows some twenty times per frame.
+``sorted_unique(values)`` is ``np.unique(values)`` of a 1-D array by one sort and a mask, 4x
+faster on numpy 2.x (52k voxel keys: 0.77 vs 2.96 ms). ``take_rows(a, index)`` is ``a[index]``
+along the first axis for a 1-D boolean mask or integer index: on numpy 2.x fancy indexing of the
+rows of a 2-D array, and boolean masks on any array, go through a slow generic path, and
+``np.take`` / ``np.compress`` give the same rows 3-5x faster (48k x 3 float64 points: a boolean
+mask 1.3 ms vs 0.22 ms, an integer index 0.73 vs 0.19 ms). A labeler selects such rows some
+twenty times per frame, a training sample a dozen.
 """
 
 from __future__ import annotations
@@ -28,4 +30,13 @@ def take_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     return np.take(a, index, axis=0)
 
 
-__all__ = ["take_rows"]
+def sorted_unique(values: np.ndarray) -> np.ndarray:
+    """The distinct values of a 1-D array, ascending: ``np.unique(values)`` (NaN-free input)."""
+    s = np.sort(np.asarray(values).reshape(-1))
+    first = np.empty(len(s), bool)
+    first[:1] = True
+    np.not_equal(s[1:], s[:-1], out=first[1:])
+    return s[first]
+
+
+__all__ = ["sorted_unique", "take_rows"]

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from oyster._arrays import take_rows
 from oyster.data.batch import PointsSample, Sample, SampleMeta
 from oyster.data.raydrop import RayDrop, RayDropParams
 from oyster.data.sources import Source, SourceSpec, build_source
@@ -251,9 +252,9 @@ class SweepDataset(Dataset):
                 if f is None:
                     continue
                 idx = np.flatnonzero(self.grid.contains(sweeps[k]))
-                keep = drop.keep_mask(f.points[idx], f.beam[idx], draws[k],
+                keep = drop.keep_mask(take_rows(f.points, idx), f.beam[idx], draws[k],
                                       f.meta.get("sensor_height"))
-                sweeps[k] = sweeps[k][idx[keep]]
+                sweeps[k] = take_rows(sweeps[k], idx[keep])
         return voxelize(sweeps, self.grid)
 
     def _points_sample(self, frames: Sequence[Frame | None],
@@ -286,8 +287,8 @@ class SweepDataset(Dataset):
                 col = pts[:, c]
                 keep &= col >= np.float32(b_lo[c])
                 keep &= col <= np.float32(b_hi[c])
-            points.append(pts[keep])
-            beams.append(np.asarray(f.beam, dtype=np.int16)[keep])
+            points.append(take_rows(pts, keep))
+            beams.append(take_rows(np.asarray(f.beam, dtype=np.int16), keep))
             counts[k] = len(points[-1])
         points = np.concatenate(points)
         beam = np.concatenate(beams)

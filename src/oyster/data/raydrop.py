@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -199,7 +200,7 @@ class RayDrop:
         idx = np.flatnonzero(keep)
         # Spherical dropping runs on the beam-dropped points (the paper applies them in order).
         sph = spherical_keep_mask(
-            np.asarray(points)[idx], params.theta_resolution, params.phi_resolution,
+            take_rows(np.asarray(points), idx), params.theta_resolution, params.phi_resolution,
             params.spherical_ratio, params.theta_offset, params.phi_offset, h, self.min_norm,
         )
         keep[idx[~sph]] = False
@@ -211,7 +212,7 @@ class RayDrop:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Drop rays from one sweep with fresh parameters; returns the kept ``(points, beam)``."""
         keep = self.keep_mask(points, beam, self.sample(rng), sensor_height)
-        return np.asarray(points)[keep], np.asarray(beam)[keep]
+        return take_rows(np.asarray(points), keep), take_rows(np.asarray(beam), keep)
 
 
 def keep_mask_torch(

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oyster._arrays import take_rows
 from oyster.errors import DataError
 from oyster.geometry.transforms import invert_rigid, transform_points
 from oyster.structures import Frame
@@ -102,7 +103,7 @@ def stack_sweeps(
         pts = frame.points
         mask = keep[k] if keep is not None else None
         if mask is not None:
-            pts = pts[mask]
+            pts = take_rows(pts, np.asarray(mask))
         if k == 0:
             out.append(np.ascontiguousarray(pts, dtype=np.float32))
         else:

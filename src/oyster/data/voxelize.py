@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oyster._arrays import sorted_unique, take_rows
 from oyster.errors import ConfigError, DataError
 from oyster.structures import FULL_RANGE, Region
 
@@ -164,11 +165,11 @@ def voxelize(points_per_sweep: Sequence[np.ndarray], grid: VoxelGrid) -> np.ndar
         if pts.ndim != 2 or pts.shape[1] < 3:
             raise DataError(f"voxelize: sweep {s} points must be (N, 3), got shape {pts.shape}")
         i, j, k, ok = _voxel_index(pts, grid)
-        i, j, k = i[ok].astype(np.int64), j[ok].astype(np.int64), k[ok].astype(np.int64)
+        i, j, k = (take_rows(v, ok).astype(np.int64) for v in (i, j, k))
         flat.append(((s * nz + k) * rows + i) * cols + j)
     if not flat:
         return np.zeros((0, 3), dtype=np.int64)
-    lin = np.unique(np.concatenate(flat))
+    lin = sorted_unique(np.concatenate(flat))
     ch, rem = np.divmod(lin, rows * cols)
     row, col = np.divmod(rem, cols)
     return np.stack([ch, row, col], axis=1)

@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from oyster._arrays import take_rows
+from oyster._arrays import sorted_unique, take_rows
 from oyster.errors import DataError
 from oyster.labelers.grid import _Grid
 
@@ -201,7 +201,7 @@ class Neighbourhood:
             rest = rest[~hit]
             if not open_.any():
                 break
-            self._query(np.unique(idx[open_]))
+            self._query(sorted_unique(idx[open_]))
         return mask
 
     # ------------------------------------------------------------------------------- subsets
