@@ -164,3 +164,45 @@ def test_frame_crop_keeps_points_and_gt_inside():
     np.testing.assert_array_equal(f.points, pts[:1])
     np.testing.assert_array_equal(f.beam, [1])
     assert len(f.gt) == 1
+
+
+# ------------------------------------------------------------------------------ with_columns
+
+
+def _three_boxes() -> Boxes:
+    bev = np.array([[1.0, 2.0, 4.0, 2.0, 0.1], [5.0, -1.0, 3.0, 1.5, 3.0],
+                    [9.0, 0.0, 1.0, 1.0, -1.0]])
+    return Boxes.from_bev(bev, score=[0.2, 0.5, 0.9])
+
+
+def test_with_columns_adds_checks_and_keeps_the_constructors_result():
+    b = _three_boxes()
+    got = b.with_columns(consistency=[0, 2, 5], track_id=[7, -1, 3])
+    want = Boxes({**{c: getattr(b, c) for c in b.columns},
+                  "consistency": [0, 2, 5], "track_id": [7, -1, 3]})
+    assert got.columns == want.columns  # the canonical column order
+    for c in want.columns:
+        assert getattr(got, c).dtype == getattr(want, c).dtype
+        np.testing.assert_array_equal(getattr(got, c), getattr(want, c))
+    assert b.consistency is None  # the original is untouched
+    np.testing.assert_array_equal(b.with_columns(ignore=True).ignore, [True, True, True])
+    assert b.with_columns(score=None).score is None
+
+
+@pytest.mark.parametrize("columns, message", [
+    ({"consistency": [0.0, np.nan, 1.0]}, "column 'consistency' has a non-finite value at row 1"),
+    ({"track_id": [1, 2]}, "column 'track_id' has 2 rows, expected 3"),
+    ({"score": [0.1, 1.5, 0.3]}, "column 'score' must be in \\[0, 1\\]"),
+    ({"speed": [1, 2, 3]}, "unknown column"),
+    ({"l": [1.0, 0.0, 2.0]}, "column 'l' must be > 0"),  # a BEV column: the full constructor
+])
+def test_with_columns_rejects_bad_new_columns(columns, message):
+    with pytest.raises(DataError, match=message):
+        _three_boxes().with_columns(**columns)
+
+
+def test_required_column_given_as_none_is_missing():
+    with pytest.raises(DataError, match="missing required column"):
+        Boxes({"x": None, "y": [0.0], "l": [1.0], "w": [1.0], "yaw": [0.0]})
+    with pytest.raises(DataError, match="cannot remove required column"):
+        _three_boxes().with_columns(x=None)

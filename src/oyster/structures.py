@@ -106,7 +106,7 @@ class Boxes:
 
     def __init__(self, columns: Mapping[str, Any], context: str = "") -> None:
         where = f" ({context})" if context else ""
-        missing = [c for c in BEV_COLUMNS if c not in columns]
+        missing = [c for c in BEV_COLUMNS if columns.get(c) is None]
         if missing:
             raise DataError(f"Boxes{where}: missing required column(s) {missing}")
         cols = _checked_columns(columns, where)
