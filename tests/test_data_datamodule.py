@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -274,6 +275,33 @@ def test_deterministic_across_worker_counts_and_epochs(source, labels):
             assert ma == mb and torch.equal(va, vb)
     # Epochs differ (new order and new augmentation draws).
     assert [m for m, _ in a[0]] != [m for m, _ in a[1]]
+
+
+def _niceness_after_worker_init(niceness, queue):
+    from oyster.data.datamodule import worker_init
+
+    worker_init(0, niceness=niceness)
+    queue.put(os.nice(0))
+
+
+@pytest.mark.skipif(not hasattr(os, "nice"), reason="POSIX only")
+def test_loader_workers_are_niced(source, labels):
+    import multiprocessing as mp
+
+    dm = make_dm(source, labels, num_workers=1, worker_niceness=7)
+    dm.setup("fit")
+    init = dm.train_dataloader().worker_init_fn
+    assert init.keywords == {"niceness": 7}
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_niceness_after_worker_init, args=(7, queue))
+    proc.start()
+    got = queue.get(timeout=60)
+    proc.join(timeout=60)
+    assert got == min(os.nice(0) + 7, 19)  # the worker's niceness, not this process's
+    assert make_dm(source, labels, num_workers=0).train_dataloader().worker_init_fn is None
+    with pytest.raises(ConfigError, match="worker_niceness"):
+        make_dm(source, labels, worker_niceness=25)
 
 
 def test_epoch_sampler():

@@ -377,6 +377,30 @@ def test_overlap_candidates_never_miss_a_pair_above_threshold(seed):
         assert all(iou[i, j] >= t - 1e-5 for i, j in extra)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_overlap_bound_on_floats_equals_the_vectorised_bound(seed, monkeypatch):
+    """The few-pairs path (Python floats) and the vectorised one give the same candidates."""
+    from oyster.geometry import bev_iou
+    from oyster.tracking import candidates
+
+    rng = np.random.default_rng(100 + seed)
+    for trial in range(40):
+        n = int(rng.integers(2, 12))
+        bev = np.column_stack([rng.uniform(0, 8, (n, 2)), rng.uniform(0.5, 6, n),
+                               rng.uniform(0.3, 2.5, n), rng.uniform(-4, 4, n)])
+        if trial % 3 == 0:
+            bev[:, 4] = 0.25  # one heading: the bound is exact
+        for t in (0.0, 0.1, 0.5):
+            monkeypatch.setattr(candidates, "SCALAR_PAIRS", 10**9)
+            few = candidates.overlap_candidates(bev, t)
+            monkeypatch.setattr(candidates, "SCALAR_PAIRS", -1)
+            vec = candidates.overlap_candidates(bev, t)
+            np.testing.assert_array_equal(few, vec)
+            iou = np.asarray(bev_iou(bev, bev))
+            want = {(i, j) for i, j in zip(*np.nonzero(iou > t), strict=True) if i < j}
+            assert want <= {tuple(p) for p in few.tolist()}
+
+
 def test_sparse_and_dense_candidate_pairs_agree():
     from oyster.tracking.greedy import candidate_pairs_by_centre_distance
 

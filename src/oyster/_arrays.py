@@ -6,7 +6,10 @@ along the first axis for a 1-D boolean mask or integer index: on numpy 2.x fancy
 rows of a 2-D array, and boolean masks on any array, go through a slow generic path, and
 ``np.take`` / ``np.compress`` give the same rows 3-5x faster (48k x 3 float64 points: a boolean
 mask 1.3 ms vs 0.22 ms, an integer index 0.73 vs 0.19 ms). A labeler selects such rows some
-twenty times per frame, a training sample a dozen.
+twenty times per frame, a training sample a dozen. The methods ``a.take`` / ``a.compress`` are
+used rather than the functions ``np.take`` / ``np.compress``, whose dispatch costs ~1 µs more per
+call (what counts on the tracker's arrays of a few hundred rows: 60 of 200 x 9 rows, by index
+``a[index]`` 2.0 µs, ``np.take`` 1.7 µs, ``a.take`` 0.6 µs; by mask 3.4, 2.4 and 1.6 µs).
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ import numpy as np
 
 
 def take_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """``a[index]`` (a copy) for ``index`` a 1-D bool mask of ``len(a)`` or 1-D int indices.
+    """``a[index]`` (a copy) for ``a`` an ndarray and ``index`` a 1-D bool mask of ``len(a)`` or
+    1-D int indices.
 
     Raises ``IndexError`` for a mask of another length (``np.compress`` alone would silently
     truncate) or an index out of range (as indexing does).
@@ -26,8 +30,8 @@ def take_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
             raise IndexError(
                 f"take_rows: boolean index of shape {index.shape} for {len(a)} rows"
             )
-        return np.compress(index, a, axis=0)
-    return np.take(a, index, axis=0)
+        return a.compress(index, axis=0)
+    return a.take(index, axis=0)
 
 
 def sorted_unique(values: np.ndarray) -> np.ndarray:

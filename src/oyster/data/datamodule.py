@@ -23,6 +23,7 @@ and :mod:`oyster.data.batch`.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -48,12 +49,15 @@ from oyster.groundtruth import PAPER_GROUND_TRUTH, EvaluatedGroundTruth
 from oyster.structures import Region
 
 
-def worker_init(worker_id: int) -> None:
-    """Loader-worker start-up: one BLAS thread per worker.
+def worker_init(worker_id: int, niceness: int = 0) -> None:
+    """Loader-worker start-up: one BLAS thread per worker, and the worker's niceness raised by
+    ``niceness`` (POSIX; see ``OysterDataModule(worker_niceness)``).
 
     torch already runs one thread per worker; numpy's BLAS pool does not, and W workers each
     spinning a pool of all cores make small matmuls (point transforms in sources) 10-40x slower.
     """
+    if niceness > 0 and hasattr(os, "nice"):
+        os.nice(niceness)
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:  # optional: scikit-learn brings it
@@ -97,6 +101,11 @@ class OysterDataModule(L.LightningDataModule):
             read and decode; sweep stacking, ray dropping and voxelising run as torch ops on the
             batch's device in :meth:`on_after_batch_transfer`, with the ray-drop draws of the CPU
             path's seeded generator, so the batches are the same voxel for voxel.
+        worker_niceness: added to the niceness of each loader worker (POSIX ``nice``; 0: none).
+            On a CPU the training process's intra-op threads use every core, and a worker that
+            preempts one of them stalls the others at the next barrier; niced workers take the
+            cores when the training leaves them idle instead (measured on 2 cores: a fit 1.2x
+            faster, ``docs/pipeline.md``). The batches are the same either way.
 
     No file is read in ``__init__``: the source is built and the logs counted in :meth:`setup`.
     """
@@ -120,6 +129,7 @@ class OysterDataModule(L.LightningDataModule):
         seed: int = 0,
         evaluated_gt: EvaluatedGroundTruth = PAPER_GROUND_TRUTH,
         device_transforms: bool = False,
+        worker_niceness: int = 10,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -145,6 +155,9 @@ class OysterDataModule(L.LightningDataModule):
         self.seed = int(seed)
         self.evaluated_gt = EvaluatedGroundTruth.coerce(evaluated_gt)
         self.device_transforms = bool(device_transforms)
+        if not 0 <= worker_niceness <= 19:
+            raise ConfigError(f"data.worker_niceness must be in 0..19, got {worker_niceness}")
+        self.worker_niceness = int(worker_niceness)
         self._source: Source | None = None
         self.datasets: dict[str, SweepDataset] = {}
 
@@ -272,7 +285,8 @@ class OysterDataModule(L.LightningDataModule):
             shuffle=False,
             num_workers=workers,
             collate_fn=collate,
-            worker_init_fn=worker_init if workers > 0 else None,
+            worker_init_fn=(functools.partial(worker_init, niceness=self.worker_niceness)
+                            if workers > 0 else None),
             pin_memory=torch.cuda.is_available(),
             persistent_workers=workers > 0 and kind == "train",
             drop_last=False,

@@ -79,10 +79,12 @@ def changed_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 # Config keys that cannot change a run's numbers: how frames are loaded and cached, how progress
 # is shown. A resume that changes only these is accepted without --force-new-round (moving a run
 # to a machine with another core count should not need it). Data augmentation is seeded per
-# (seed, epoch, log, frame), so the number of loader workers does not change a batch, and the
-# frame cache stores the simulated arrays unchanged.
+# (seed, epoch, log, frame), so the number of loader workers does not change a batch (nor their
+# niceness, which only changes when they run), and the frame cache stores the simulated arrays
+# unchanged.
 NEUTRAL_KEYS = (
     "data.init_args.num_workers",
+    "data.init_args.worker_niceness",
     "data.init_args.source.options.cache_dir",
     "trainer.enable_progress_bar",
     "trainer.enable_model_summary",

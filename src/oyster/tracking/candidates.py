@@ -9,6 +9,8 @@ computation for a few boxes and a sweep along x for many; with group labels, ind
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from oyster.geometry.pairs import upper_pairs
@@ -16,6 +18,11 @@ from oyster.geometry.pairs import upper_pairs
 # Candidate searches over at most this many (a, b) pairs use the dense distance matrix (a dozen
 # numpy operations); larger ones the sweep along x (no K x D matrix).
 DENSE_PAIRS = 4096
+
+# Up to this many pairs within reach, :func:`overlap_candidates` computes its bound on Python
+# floats: a numpy call costs 1-3 µs whatever its size and the vectorised bound takes ~35 of them,
+# while a tracker step usually has 0-3 such pairs (a pair costs ~3 µs in the loop).
+SCALAR_PAIRS = 8
 
 
 def candidate_pairs_by_centre_distance(
@@ -113,13 +120,19 @@ def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = 
     n = len(bev)
     if n < 2:
         return np.zeros((0, 2), np.int64)
-    # Per-box columns once (1-D gathers per pair are cheaper than gathering (P, 5) rows; this
-    # runs at every tracker step on a few dozen boxes, where the number of operations counts).
-    x, y, length, width, yaw = (np.ascontiguousarray(col) for col in bev[:, :5].T)
+    # Per-box columns once, in one copy (1-D gathers per pair are cheaper than gathering (P, 5)
+    # rows; this runs at every tracker step on a few dozen boxes, where the number of operations
+    # counts).
+    x, y, length, width, yaw = np.ascontiguousarray(bev[:, :5].T)
     # boxes farther apart than the sum of their half-diagonals cannot intersect
     i, j = _pairs_within_xy(x, y, 0.5 * np.hypot(length, width), groups)
     if len(i) == 0:
         return np.zeros((0, 2), np.int64)
+    if len(i) <= SCALAR_PAIRS:
+        maybe = _overlap_bound_few(bev, i, j, iou)
+        out = np.empty((len(maybe), 2), np.int64)
+        out[:, 0], out[:, 1] = i[maybe], j[maybe]
+        return out
     # p, q: both orders of every pair at once, so the bound below runs once for both frames
     m = len(i)
     p, q = np.concatenate((i, j)), np.concatenate((j, i))
@@ -146,6 +159,38 @@ def overlap_candidates(bev: np.ndarray, iou: float, groups: np.ndarray | None = 
     out = np.empty((len(maybe), 2), np.int64)
     out[:, 0], out[:, 1] = i[maybe], j[maybe]
     return out
+
+
+def _overlap_bound_few(bev: np.ndarray, i: np.ndarray, j: np.ndarray, iou: float) -> list[int]:
+    """The bound of :func:`overlap_candidates` for a few pairs ``(i[k], j[k])``, on Python floats
+    (the same formulas, pair by pair): the positions ``k`` of the pairs whose IoU may exceed
+    ``iou``. Rounding may differ from the vectorised bound in the last bit, which the relative
+    margin absorbs; the exact IoU decides afterwards either way."""
+    out = []
+    rows_i = bev[i, :5].tolist()
+    rows_j = bev[j, :5].tolist()
+    for k, ((xi, yi, li, wi, ai), (xj, yj, lj, wj, aj)) in enumerate(zip(rows_i, rows_j)):
+        ci, si, cj, sj = math.cos(ai), math.sin(ai), math.cos(aj), math.sin(aj)
+        # |cos|, |sin| of the relative heading (the same in both frames)
+        c, s = abs(ci * cj + si * sj), abs(ci * sj - si * cj)
+        dx, dy = xj - xi, yj - yi
+        # j's rectangle in i's frame, then i's in j's frame
+        in_i = _aligned_overlap(ci * dx + si * dy, ci * dy - si * dx,
+                                0.5 * (c * lj + s * wj), 0.5 * (s * lj + c * wj), 0.5 * li, 0.5 * wi)
+        in_j = _aligned_overlap(-(cj * dx + sj * dy), sj * dx - cj * dy,
+                                0.5 * (c * li + s * wi), 0.5 * (s * li + c * wi), 0.5 * lj, 0.5 * wj)
+        inter = min(in_i, in_j)
+        if inter > iou * (li * wi + lj * wj - inter) * (1.0 - 1e-9) - 1e-12:
+            out.append(k)
+    return out
+
+
+def _aligned_overlap(u: float, v: float, eu: float, ev: float, hl: float, hw: float) -> float:
+    """Area of the overlap of ``[-hl, hl] x [-hw, hw]`` with the rectangle of half extents
+    ``eu, ev`` centred at ``(u, v)`` (square metres)."""
+    ou = min(hl, u + eu) - max(-hl, u - eu)
+    ov = min(hw, v + ev) - max(-hw, v - ev)
+    return ou * ov if ou > 0.0 and ov > 0.0 else 0.0
 
 
 def _pairs_within(xy: np.ndarray, reach: np.ndarray, groups: np.ndarray | None

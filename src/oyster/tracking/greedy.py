@@ -197,6 +197,10 @@ class _Lockstep:
         self.frame_table = np.full((self.steps, len(self.seqs)), -1, np.int64)
         for g, ids in enumerate(self.frame_ids):
             self.frame_table[:len(ids), g] = ids
+        # per position: the groups still running, and whether a group ended just before it
+        self.active = [[g for g, t in enumerate(self.lengths) if pos < t]
+                       for pos in range(self.steps)]
+        self.ended = [pos in self.lengths for pos in range(self.steps)]
         self.f = np.zeros((0, _NF))
         self.i = np.zeros((0, _NI), np.int64)
         self.next_id = np.zeros(len(self.seqs), np.int64)
@@ -243,8 +247,8 @@ class _Lockstep:
     def step(self, pos: int) -> None:
         """Forecast, match, update, end weak tracklets and run NMS for position ``pos``."""
         trk = self.trk
-        active = [g for g, t in enumerate(self.lengths) if pos < t]
-        if any(t == pos for t in self.lengths):  # a sequence has ended: drop its tracklets
+        active = self.active[pos]
+        if self.ended[pos]:  # a sequence has ended: drop its tracklets
             live = np.isin(self.i[:, _GRP], active)
             self.f, self.i = self.f[live], self.i[live]
         # the groups' detections one after the other; group and index within it (stacked once)
