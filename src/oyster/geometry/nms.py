@@ -99,9 +99,12 @@ def nms_over_pairs(scores: np.ndarray, pairs: np.ndarray, iou: np.ndarray,
         ``(N,)`` bool: which boxes are kept.
     """
     keep = np.ones(len(scores), bool)
-    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-    if len(pairs) == 0:
+    # only the pairs above the threshold can suppress: the others change nothing, and with none
+    # every box is kept
+    hit = (np.asarray(iou) > iou_threshold).nonzero()[0]
+    if len(hit) == 0:
         return keep
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2).take(hit, axis=0)
     cand, local = np.unique(pairs, return_inverse=True)
     local = local.reshape(-1, 2)
     order = np.argsort(-np.asarray(scores)[cand], kind="stable")  # ties: lower index first
@@ -109,8 +112,7 @@ def nms_over_pairs(scores: np.ndarray, pairs: np.ndarray, iou: np.ndarray,
     rank[order] = np.arange(len(cand))
     ri, rj = rank[local[:, 0]], rank[local[:, 1]]
     over = np.zeros((len(cand), len(cand)), bool)
-    hit = np.asarray(iou) > iou_threshold
-    over[np.minimum(ri, rj)[hit], np.maximum(ri, rj)[hit]] = True
+    over[np.minimum(ri, rj), np.maximum(ri, rj)] = True
     kept = np.zeros(len(cand), bool)
     kept[_greedy_pass(over)] = True
     keep[cand[order]] = kept

@@ -85,8 +85,11 @@ def _sweep_pairs(a: np.ndarray, b: np.ndarray, radius: float,
     rows = np.arange(k, dtype=np.int64).repeat(counts)
     # sorted positions lo[r], lo[r] + 1, ... of each row's window, for all rows at once
     cols = order[np.arange(int(end[-1]), dtype=np.int64) + (lo - end + counts).repeat(counts)]
-    d = a[rows] - b[cols]
-    dist = np.sqrt((d * d).sum(axis=1))
+    # per coordinate: 1-D gathers are ~5x cheaper than gathering (P, 2) rows; dx² + dy² is the
+    # dense path's sum, so both paths round alike
+    dx = a[:, 0][rows] - b[:, 0][cols]
+    dy = a[:, 1][rows] - b[:, 1][cols]
+    dist = np.sqrt(dx * dx + dy * dy)
     keep = dist <= radius  # windows never cross groups (see _group_shift)
     return rows[keep], cols[keep], dist[keep]
 

@@ -60,12 +60,14 @@ def _turn(a: np.ndarray) -> np.ndarray:
     return (a + 0.25 * math.pi) % (0.5 * math.pi) - 0.25 * math.pi
 
 
-# Columns of the packed tracklet state, one row per live tracklet of any pass. Floats: its box at
+# Rows of the packed tracklet state, one column per live tracklet of any pass. Floats: its box at
 # t-1 (x, y, l, w, yaw, as a detection), its confidence c, and its centre and heading at t-2.
 # Integers: the pass (group), the frame index and the detection of the last step (-1:
 # extrapolated), the id (unique within its pass) and the length n. The first 6 float and all the
-# integer columns are what a step records. (No age: a new tracklet has p0 = p1, so its forecast
-# is p1 without a test on its age.)
+# integer rows are what a step records. (No age: a new tracklet has p0 = p1, so its forecast is
+# p1 without a test on its age.) One row per quantity rather than one column: a step works on
+# whole quantities (the centres, the confidences), which are then contiguous, and a numpy
+# operation on a strided column of a (K, 9) array costs 3-8x more (4 vs 1 µs at K = 200).
 _BOX, _XY, _YAW, _CONF, _XY0, _YAW0 = slice(0, 5), slice(0, 2), 4, 5, slice(6, 8), 8
 _NF = 9
 _GRP, _FRAME, _DET, _ID, _LEN = 0, 1, 2, 3, 4
@@ -201,8 +203,8 @@ class _Lockstep:
         self.active = [[g for g, t in enumerate(self.lengths) if pos < t]
                        for pos in range(self.steps)]
         self.ended = [pos in self.lengths for pos in range(self.steps)]
-        self.f = np.zeros((0, _NF))
-        self.i = np.zeros((0, _NI), np.int64)
+        self.f = np.zeros((_NF, 0))
+        self.i = np.zeros((_NI, 0), np.int64)
         self.next_id = np.zeros(len(self.seqs), np.int64)
         self.out_m: list[list[np.ndarray]] = [[] for _ in self.seqs]
         self.out_id: list[list[np.ndarray]] = [[] for _ in self.seqs]
@@ -239,6 +241,7 @@ class _Lockstep:
             self._det_offset.append(self._det_offset[-1] + starts[-1] + 1)
         counts_a = np.asarray(counts, np.int64)
         self._det_all = np.concatenate(blocks) if blocks else np.zeros((0, 5))
+        self._det_rows = np.ascontiguousarray(self._det_all.T)  # (5, total): x, y, l, w, yaw
         self._grp_all = np.repeat(np.asarray(groups, np.int64), counts_a)
         first = np.repeat(np.cumsum(counts_a) - counts_a, counts_a)
         self._local_all = np.arange(len(self._grp_all)) - first
@@ -249,31 +252,32 @@ class _Lockstep:
         trk = self.trk
         active = self.active[pos]
         if self.ended[pos]:  # a sequence has ended: drop its tracklets
-            live = np.isin(self.i[:, _GRP], active)
-            self.f, self.i = self.f[live], self.i[live]
+            live = np.isin(self.i[_GRP], active).nonzero()[0]
+            self.f, self.i = self.f.take(live, axis=1), self.i.take(live, axis=1)
         # the groups' detections one after the other; group and index within it (stacked once)
         det_start = self._det_start[pos]
         o0 = self._det_offset[pos]
         n_det = det_start[-1]
         det = self._det_all[o0:o0 + n_det]
+        det_rows = self._det_rows[:, o0:o0 + n_det]
         single = len(active) == 1
         det_grp = None if single else self._grp_all[o0:o0 + n_det]
         det_local = self._local_all[o0:o0 + n_det + 1]  # ends with the sentinel's -1
         f, iv = self.f, self.i
-        k = len(f)
-        grp = iv[:, _GRP]
+        k = f.shape[1]
+        grp = iv[_GRP]
 
         # 1. forecast: p1 + (p1 - p0), the heading step as the rectangle's turn; a new tracklet
         #    has p0 = p1
-        pred_xy = f[:, _XY] - f[:, _XY0]
-        pred_xy += f[:, _XY]
-        pred_yaw = _wrap(f[:, _YAW] + _turn(f[:, _YAW] - f[:, _YAW0]))
+        pred_xy = f[_XY] - f[_XY0]
+        pred_xy += f[_XY]
+        pred_yaw = _wrap(f[_YAW] + _turn(f[_YAW] - f[_YAW0]))
 
         # 2. match
         rows, cols, dist = candidate_pairs_by_centre_distance(
-            pred_xy, det[:, :2], trk.max_distance, None if single else grp, det_grp)
-        ids, length = iv[:, _ID], iv[:, _LEN]
-        priority = np.lexsort((ids, -length, -f[:, _CONF]))
+            pred_xy.T, det[:, :2], trk.max_distance, None if single else grp, det_grp)
+        ids, length = iv[_ID], iv[_LEN]
+        priority = np.lexsort((ids, -length, -f[_CONF]))
         if single or self.separable:
             assign = trk.matcher(rows, cols, dist, (k, n_det), priority)
         else:
@@ -287,16 +291,16 @@ class _Lockstep:
         m[md] = length[mi]
         tid = np.full(n_det, -1, np.int64)
         tid[md] = ids[mi]
-        conf = f[:, _CONF]
+        conf = f[_CONF]
         w = self.weights[length[mi]]
         conf[mi] = (w * conf[mi] + trk.detection_confidence) / (w + 1.0)
         conf[~matched] *= trk.miss_decay
-        f[:, _XY0] = f[:, _XY]
-        f[:, _YAW0] = f[:, _YAW]
-        f[:, _XY] = pred_xy
-        f[:, _YAW] = pred_yaw
-        f[mi, _BOX] = det[md]
-        iv[:, _LEN] += 1 if trk.count_extrapolated else matched
+        f[_XY0] = f[_XY]
+        f[_YAW0] = f[_YAW]
+        f[_XY] = pred_xy
+        f[_YAW] = pred_yaw
+        f[_BOX, mi] = det_rows[:, md]
+        iv[_LEN] += 1 if trk.count_extrapolated else matched
 
         # new tracklets for the unmatched detections
         free = np.ones(n_det, bool)
@@ -312,17 +316,17 @@ class _Lockstep:
             new_ids = self.next_id[g_new] + rank
             self.next_id += np.bincount(g_new, minlength=len(self.next_id))
         tid[fi] = new_ids
-        fn = np.empty((len(fi), _NF))
-        fn[:, _BOX] = det[fi]
-        fn[:, _CONF] = trk.new_confidence
-        fn[:, _XY0] = fn[:, _XY]
-        fn[:, _YAW0] = fn[:, _YAW]
-        inew = np.empty((len(fi), _NI), np.int64)
-        inew[:, _GRP] = g_new
-        inew[:, _ID] = new_ids
-        inew[:, _LEN] = 1
-        f = np.concatenate((f, fn))
-        iv = np.concatenate((iv, inew))
+        fn = np.empty((_NF, len(fi)))
+        fn[_BOX] = det_rows[:, fi]
+        fn[_CONF] = trk.new_confidence
+        fn[_XY0] = fn[_XY]
+        fn[_YAW0] = fn[_YAW]
+        inew = np.empty((_NI, len(fi)), np.int64)
+        inew[_GRP] = g_new
+        inew[_ID] = new_ids
+        inew[_LEN] = 1
+        f = np.concatenate((f, fn), axis=1)
+        iv = np.concatenate((iv, inew), axis=1)
         det_row = np.concatenate((assign, fi))  # detection of each row, -1 if extrapolated
         for j, g in enumerate(active):
             self.out_m[g].append(m[det_start[j]:det_start[j + 1]])
@@ -330,29 +334,31 @@ class _Lockstep:
 
         # record this step of every tracklet (trailing extrapolations are trimmed at the end)
         if single:
-            iv[:, _FRAME] = self.frame_table[pos, active[0]]
-            iv[:, _DET] = det_row
+            iv[_FRAME] = self.frame_table[pos, active[0]]
+            iv[_DET] = det_row
         else:  # frame index and detection index within the row's own group (-1 stays -1)
-            iv[:, _FRAME] = self.frame_table[pos][iv[:, _GRP]]
-            iv[:, _DET] = det_local[det_row]
+            iv[_FRAME] = self.frame_table[pos][iv[_GRP]]
+            iv[_DET] = det_local[det_row]
         # (views: f and iv are this step's own arrays, never written after this point)
-        self.rec_f.append(f[:, :_NREC_F])
+        self.rec_f.append(f[:_NREC_F])
         self.rec_i.append(iv)
 
         # 4. end weak tracklets, then NMS over the rest
-        keep = (f[:, _CONF] >= trk.min_confidence).nonzero()[0]
+        keep = (f[_CONF] >= trk.min_confidence).nonzero()[0]
         if trk.nms_iou is not None and len(keep) > 1:
-            g_keep = None if single else iv[keep, _GRP]
-            kept = _nms_keep(f[keep, _BOX], f[keep, _CONF], trk.nms_iou, g_keep)
+            g_keep = None if single else iv[_GRP].take(keep)
+            # (n, 5) boxes as a view of contiguous (5, n) rows: the bound reads them as columns
+            kept = _nms_keep(f[_BOX].take(keep, axis=1).T, f[_CONF].take(keep), trk.nms_iou,
+                             g_keep)
             if kept is not None:
                 keep = keep[kept]
-        self.f, self.i = f[keep], iv[keep]
+        self.f, self.i = f.take(keep, axis=1), iv.take(keep, axis=1)
 
     def _match_per_group(self, rows: np.ndarray, cols: np.ndarray, dist: np.ndarray,
                          priority: np.ndarray, active: list[int], det_start: list[int]
                          ) -> np.ndarray:
         """The matcher called once per group, on that group's tracklets and detections."""
-        grp = self.i[:, _GRP]
+        grp = self.i[_GRP]
         assign = np.full(len(grp), -1, np.int64)
         for j, g in enumerate(active):
             mine = np.flatnonzero(grp == g)  # this group's rows, in their order
@@ -368,9 +374,10 @@ class _Lockstep:
 
     def results(self) -> list[TrackingResult]:
         """One :class:`TrackingResult` per sequence."""
-        if self.rec_f:
-            rec_f, rec_i = np.concatenate(self.rec_f), np.concatenate(self.rec_i)
-            step = np.arange(len(self.rec_i)).repeat([len(r) for r in self.rec_i])
+        if self.rec_f:  # one row per record from here on
+            rec_f = np.ascontiguousarray(np.concatenate(self.rec_f, axis=1).T)
+            rec_i = np.ascontiguousarray(np.concatenate(self.rec_i, axis=1).T)
+            step = np.arange(len(self.rec_i)).repeat([r.shape[1] for r in self.rec_i])
         else:
             rec_f, rec_i = np.zeros((0, _NREC_F)), np.zeros((0, _NREC_I), np.int64)
             step = np.zeros(0, np.int64)
