@@ -30,7 +30,8 @@ For each preset it measures, in the same run:
    ``oyster.models`` is available, with the dense input tensor (the reference) and with the
    occupied voxels (``sparse_input``, the CPU default), and their ratio;
    ``--precision bf16-mixed`` runs it under bf16 autocast and ``--channels-last`` in the
-   channels-last layout (the model's ``channels_last`` option).
+   channels-last layout (the model's ``channels_last`` option), and then also times the module's
+   default input in both layouts, interleaved, and prints their ratio.
 3. **memory**: peak Python-heap allocation of the main process during loading (tracemalloc), the
    peak RSS of the process and of its (worker) children, the sparse batch's size against the dense
    tensor it replaces, and the peak CUDA memory of the training step.
@@ -368,6 +369,19 @@ def run_preset(name: str, args: argparse.Namespace, tmp: Path) -> None:
               f"{args.precision}, channels_last {args.channels_last}): {rate[sparse]:8.2f} "
               f"samples/s (median of {len(trains[sparse])}){extra}")
     print(f"  ratio sparse input / dense input (the reference): {rate[True] / rate[False]:.2f}")
+    if args.channels_last:
+        # the layout's own effect: the module's default input in the default layout (the
+        # reference) and in channels-last, interleaved
+        default_sparse = device.type == "cpu"
+        layout: dict[bool, list[float]] = {False: [], True: []}
+        for _ in range(args.repeats if args.train_repeats is None else args.train_repeats):
+            for cl in (False, True):
+                tr = time_training(p, main["first_batch"], args.steps, device, train_bs,
+                                   args.precision, cl, sparse_input=default_sparse)
+                layout[cl].append(tr["samples_per_s"])
+        lr = {k: statistics.median(v) for k, v in layout.items()}
+        print(f"  ratio channels_last / default layout ({'sparse' if default_sparse else 'dense'} "
+              f"input): {lr[True] / lr[False]:.2f} ({lr[False]:.2f} vs {lr[True]:.2f} samples/s)")
     tr = {"samples_per_s": rate[torch.device(device).type == "cpu"]}  # the module's default
     for label, key in (("CPU path", "cpu-w"), ("device path", "dev-w")):
         ratio = med[key] / tr["samples_per_s"]

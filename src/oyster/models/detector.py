@@ -75,7 +75,9 @@ class DetectorModule(L.LightningModule):
         channels_last: keep the network's weights and the dense input in ``torch.channels_last``
             memory layout (NHWC), which cuDNN's fastest convolutions want, above all with
             ``trainer.precision: bf16-mixed`` on a GPU. The numbers are the same up to the
-            convolutions' rounding; off by default (on CPU it gains nothing).
+            convolutions' rounding. Off by default; on a CPU with the sparse input it saves the
+            layout copies around oneDNN's convolutions (a training step of the synthetic preset:
+            0.87-0.90 of the time, ``docs/detector.md``), so ``configs/synthetic.yaml`` sets it.
 
         sparse_input: feed the network the occupied voxels
             (:class:`~oyster.models.occupancy_conv.SparseOccupancy`) instead of the dense tensor,
