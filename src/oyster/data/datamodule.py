@@ -104,8 +104,8 @@ class OysterDataModule(L.LightningDataModule):
         worker_niceness: added to the niceness of each loader worker (POSIX ``nice``; 0: none).
             On a CPU the training process's intra-op threads use every core, and a worker that
             preempts one of them stalls the others at the next barrier; niced workers take the
-            cores when the training leaves them idle instead (measured on 2 cores: a fit 1.2x
-            faster, ``docs/pipeline.md``). The batches are the same either way.
+            cores when the training leaves them idle instead (measured on 2 cores: short fits
+            1.11-1.24x faster, ``docs/pipeline.md``). The batches are the same either way.
 
     No file is read in ``__init__``: the source is built and the logs counted in :meth:`setup`.
     """

@@ -172,16 +172,19 @@ def _overlap_bound_few(bev: np.ndarray, i: np.ndarray, j: np.ndarray, iou: float
     out = []
     rows_i = bev[i, :5].tolist()
     rows_j = bev[j, :5].tolist()
-    for k, ((xi, yi, li, wi, ai), (xj, yj, lj, wj, aj)) in enumerate(zip(rows_i, rows_j)):
+    pairs = enumerate(zip(rows_i, rows_j, strict=True))
+    for k, ((xi, yi, li, wi, ai), (xj, yj, lj, wj, aj)) in pairs:
         ci, si, cj, sj = math.cos(ai), math.sin(ai), math.cos(aj), math.sin(aj)
         # |cos|, |sin| of the relative heading (the same in both frames)
         c, s = abs(ci * cj + si * sj), abs(ci * sj - si * cj)
         dx, dy = xj - xi, yj - yi
         # j's rectangle in i's frame, then i's in j's frame
         in_i = _aligned_overlap(ci * dx + si * dy, ci * dy - si * dx,
-                                0.5 * (c * lj + s * wj), 0.5 * (s * lj + c * wj), 0.5 * li, 0.5 * wi)
+                                0.5 * (c * lj + s * wj), 0.5 * (s * lj + c * wj),
+                                0.5 * li, 0.5 * wi)
         in_j = _aligned_overlap(-(cj * dx + sj * dy), sj * dx - cj * dy,
-                                0.5 * (c * li + s * wi), 0.5 * (s * li + c * wi), 0.5 * lj, 0.5 * wj)
+                                0.5 * (c * li + s * wi), 0.5 * (s * li + c * wi),
+                                0.5 * lj, 0.5 * wj)
         inter = min(in_i, in_j)
         if inter > iou * (li * wi + lj * wj - inter) * (1.0 - 1e-9) - 1e-12:
             out.append(k)

@@ -240,8 +240,9 @@ class _Lockstep:
             self._det_start.append(starts)
             self._det_offset.append(self._det_offset[-1] + starts[-1] + 1)
         counts_a = np.asarray(counts, np.int64)
-        self._det_all = np.concatenate(blocks) if blocks else np.zeros((0, 5))
-        self._det_rows = np.ascontiguousarray(self._det_all.T)  # (5, total): x, y, l, w, yaw
+        # one row per box parameter, (5, total): x, y, l, w, yaw (as the state, see _BOX)
+        self._det_rows = np.ascontiguousarray(
+            (np.concatenate(blocks) if blocks else np.zeros((0, 5))).T)
         self._grp_all = np.repeat(np.asarray(groups, np.int64), counts_a)
         first = np.repeat(np.cumsum(counts_a) - counts_a, counts_a)
         self._local_all = np.arange(len(self._grp_all)) - first
@@ -258,7 +259,6 @@ class _Lockstep:
         det_start = self._det_start[pos]
         o0 = self._det_offset[pos]
         n_det = det_start[-1]
-        det = self._det_all[o0:o0 + n_det]
         det_rows = self._det_rows[:, o0:o0 + n_det]
         single = len(active) == 1
         det_grp = None if single else self._grp_all[o0:o0 + n_det]
@@ -275,7 +275,7 @@ class _Lockstep:
 
         # 2. match
         rows, cols, dist = candidate_pairs_by_centre_distance(
-            pred_xy.T, det[:, :2], trk.max_distance, None if single else grp, det_grp)
+            pred_xy.T, det_rows[_XY].T, trk.max_distance, None if single else grp, det_grp)
         ids, length = iv[_ID], iv[_LEN]
         priority = np.lexsort((ids, -length, -f[_CONF]))
         if single or self.separable:
