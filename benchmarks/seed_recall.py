@@ -8,20 +8,26 @@ scored as ``oyster evaluate`` scores a label store
 box scoring 1.0; the script checks that its overall numbers equal ``evaluate_store``'s).
 Printed, in percent: recall at BEV IoU 0.3 / 0.5 / 0.7 and at ΔDTC 1.5 m, over all counted
 ground truth and, when the ground truth has track ids, over its moving and its static boxes (the
-other kind ignored: a box on it is neither a hit nor a false positive), plus boxes per frame.
+other kind ignored: a box on it is neither a hit nor a false positive), plus boxes per frame and
+*clutter*: the share of the seed boxes in the region whose BEV IoU is below 0.1 with every
+annotated box of any class (counted or not), i.e. boxes on background.
 
 A ground-truth box is *moving* when its track's world-frame centre moves faster than
 ``--moving-speed`` (0.5 m/s) between the neighbouring frames where the track is annotated
 (central difference; one-sided at the ends); a track annotated in one frame only is in neither
 subset. ``--cluster-stats`` also prints, for ``pp_score`` labelers, the score-graph clusters per
 frame before and after the box filters (size quantiles, the largest cluster's BEV extent,
-persistent clusters).
+persistent clusters). ``--filter-gt`` applies MODEST's persistence filter
+(:func:`oyster.labelers.persistence.persistence_filter`, the ``pp_score`` labeler's window, radius
+and ground removal) to the counted ground-truth boxes themselves and prints the share it keeps, per
+subset and cut: what MODEST's self-training rounds would keep of perfect pseudo-labels.
 
 Examples::
 
     python benchmarks/seed_recall.py                        # synthetic val logs, 3 labelers
     python benchmarks/seed_recall.py --config configs/synthetic.yaml --logs synth-006 \\
         --labelers dbscan pp_score pp_score:keep=ephemeral --frames 20 --cluster-stats
+    python benchmarks/seed_recall.py --labelers --filter-gt --frames 20   # the filter on the GT
 
 A labeler is ``NAME`` or ``NAME:KEY=VALUE[,KEY=VALUE...]`` (values read as YAML: numbers,
 strings, lists), e.g. ``pp_score:keep=ephemeral,persistence_percentile=50``.
@@ -108,6 +114,26 @@ def moving_flags(source: Any, log_id: str, gt: list[Boxes | None],
     return out
 
 
+def clutter_share(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
+                  region: Any) -> float:
+    """% of the boxes in ``region`` with BEV IoU < 0.1 against every GT box (any class)."""
+    from oyster.geometry import bev_iou
+
+    total = background = 0
+    for log_id, frames in preds.items():
+        for i, g in enumerate(gt[log_id]):
+            if g is None:
+                continue
+            b = frames[i]
+            b = b[region.contains(np.column_stack([b.x, b.y]))]
+            if not len(b):
+                continue
+            best = bev_iou(b.bev, g.bev).max(axis=1) if len(g) else np.zeros(len(b))
+            total += len(b)
+            background += int((best < 0.1).sum())
+    return 100.0 * background / total if total else float("nan")
+
+
 def score(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
           motion: dict[str, list[np.ndarray | None]], subset: str, region: Any,
           max_detections: int) -> dict[str, float] | None:
@@ -184,12 +210,62 @@ def cluster_stats(labeler: Any, source: Any, log_id: str) -> dict[str, float]:
     }
 
 
+def filter_gt_shares(cfg: Any, source: Any, logs: list[str], gt: dict[str, list[Boxes | None]],
+                     motion: dict[str, list[np.ndarray | None]], counted: Any,
+                     given: dict[str, Any], cuts: tuple[float, ...]) -> list[str]:
+    """Markdown rows: the share (%) of counted GT boxes that MODEST's filter keeps, per cut.
+
+    ``counted(g)`` is the ``(M,)`` bool mask of the boxes the metrics count (the evaluation rule
+    already ignores boxes without points); a box without non-ground points is kept, as the
+    filter keeps it. The filter's PP
+    scores are computed once per frame (a temporary score cache) and every cut reuses them.
+    """
+    from oyster.labelers.persistence import persistence_filter
+    from oyster.labelers.score_cache import ScoreCache
+    from oyster.selftrain.settings import labeler_params_for
+
+    params = labeler_params_for(cfg, "pp_score", given)
+    kept: dict[float, dict[str, list[int]]] = {c: {s: [0, 0] for s in SUBSETS} for c in cuts}
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = ScoreCache(tmp)
+        for log in logs:
+            frames = [i for i, g in enumerate(gt[log]) if g is not None]
+            boxes = []
+            for i in frames:
+                g = gt[log][i]
+                if g.track_id is None:
+                    raise SystemExit(f"--filter-gt: log {log} frame {i}: ground truth without "
+                                     "track_id (needed to tell the kept boxes)")
+                boxes.append(g[counted(g)])
+            for cut in cuts:
+                out = persistence_filter(source, log, np.asarray(frames), boxes, params,
+                                         threshold=cut, score_cache=cache)
+                for i, b, k in zip(frames, boxes, out, strict=True):
+                    flags = motion[log][i]
+                    g = gt[log][i]
+                    flag_of = ({} if flags is None else
+                               dict(zip(g.track_id.tolist(), flags.tolist(), strict=True)))
+                    kept_ids = set(k.track_id.tolist())
+                    for tid in b.track_id.tolist():
+                        state = flag_of.get(tid, -1)
+                        for subset in SUBSETS:
+                            if subset == "all" or state == (1 if subset == "moving" else 0):
+                                kept[cut][subset][0] += tid in kept_ids
+                                kept[cut][subset][1] += 1
+    rows = []
+    for cut in cuts:
+        cells = [f"{100 * k / n:.1f} ({k}/{n})" if n else "-"
+                 for k, n in (kept[cut][s] for s in SUBSETS)]
+        rows.append(f"| {cut:g} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="configs/synthetic.yaml", help="experiment config")
     ap.add_argument("--logs", nargs="+", default=None,
                     help="log ids (default: the config's 'val' split, else every log)")
-    ap.add_argument("--labelers", nargs="+", default=list(DEFAULT_LABELERS),
+    ap.add_argument("--labelers", nargs="*", default=list(DEFAULT_LABELERS),
                     help="NAME or NAME:KEY=VALUE,... (default: %(default)s)")
     ap.add_argument("--frames", type=int, default=None, help="first N frames of each log only")
     ap.add_argument("--max-detections", type=int, default=100)
@@ -197,6 +273,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="m/s above which a ground-truth box is moving (default 0.5)")
     ap.add_argument("--cluster-stats", action="store_true",
                     help="also print pp_score cluster statistics (clusters, sizes, extents)")
+    ap.add_argument("--filter-gt", nargs="?", const="", default=None, metavar="KEY=VALUE,...",
+                    help="also apply MODEST's persistence filter to the ground truth (pp_score "
+                         "parameters, e.g. window=2) and print the share it keeps")
+    ap.add_argument("--cuts", nargs="+", type=float, default=[0.7],
+                    help="persistence cuts for --filter-gt (default 0.7, MODEST's)")
     args = ap.parse_args(argv)
 
     from oyster.commands.evaluate import _region
@@ -218,6 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     gt = {log: gt_cache.log(log) for log in logs}
     motion = {log: moving_flags(source, log, gt[log], args.moving_speed) for log in logs}
     n_frames = sum(sum(g is not None for g in gt[log]) for log in logs)
+    def counted(g: Boxes) -> np.ndarray:
+        return ~g.ignore & region.contains(np.column_stack([g.x, g.y]))
+
     counts = {}
     for subset in SUBSETS:
         c = 0
@@ -225,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             for i, g in enumerate(gt[log]):
                 if g is None:
                     continue
-                keep = ~g.ignore & region.contains(np.column_stack([g.x, g.y]))
+                keep = counted(g)
                 if subset != "all" and motion[log][i] is not None:
                     keep &= motion[log][i] == (1 if subset == "moving" else 0)
                 c += int(keep.sum())
@@ -252,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
         for _, key in KEYS:
             a, b = results["all"][key], ref[key]
             assert abs(a - b) < 1e-6 or (np.isnan(a) and np.isnan(b)), (spec, key, a, b)
-        rows.append((spec, n_boxes, dt, results))
+        rows.append((spec, n_boxes, clutter_share(preds, gt, region), dt, results))
         if args.cluster_stats and hasattr(labeler, "cluster_window"):
             for log in logs:
                 stats = cluster_stats(labeler, source, log)
@@ -260,11 +344,11 @@ def main(argv: list[str] | None = None) -> int:
                       + ", ".join(f"{k} {v:.1f}" for k, v in stats.items()))
 
     head = ["labeler", "GT subset", *[k for k, _ in KEYS], "R@IoU0.3 0-40m", "R@IoU0.3 40-80m",
-            "boxes/frame", "s/frame"]
+            "boxes/frame", "clutter %", "s/frame"]
     print()
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
-    for spec, n_boxes, dt, results in rows:
+    for spec, n_boxes, clutter, dt, results in rows:
         for subset in SUBSETS:
             res = results[subset]
             if res is None:
@@ -273,7 +357,15 @@ def main(argv: list[str] | None = None) -> int:
             for bucket in ("0-40m", "40-80m"):
                 vals.append(f"{100 * res.get(f'recall@iou0.3/{bucket}', float('nan')):.1f}")
             print(f"| {spec} | {subset} | " + " | ".join(vals)
-                  + f" | {n_boxes:.1f} | {dt:.2f} |")
+                  + f" | {n_boxes:.1f} | {clutter:.1f} | {dt:.2f} |")
+    if args.filter_gt is not None:
+        _, given = parse_labeler(f"pp_score:{args.filter_gt}")
+        print(f"\nMODEST's persistence filter on the counted GT boxes "
+              f"(pp_score {given or 'defaults'}): share kept, %")
+        print("\n| cut | " + " | ".join(SUBSETS) + " |\n|---|" + "---|" * len(SUBSETS))
+        for row in filter_gt_shares(cfg, source, logs, gt, motion, counted, given,
+                                    tuple(args.cuts)):
+            print(row)
     return 0
 
 
