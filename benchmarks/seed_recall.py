@@ -10,7 +10,11 @@ Printed, in percent: recall at BEV IoU 0.3 / 0.5 / 0.7 and at ΔDTC 1.5 m, over 
 ground truth and, when the ground truth has track ids, over its moving and its static boxes (the
 other kind ignored: a box on it is neither a hit nor a false positive), plus boxes per frame and
 *clutter*: the share of the seed boxes in the region whose BEV IoU is below 0.1 with every
-annotated box of any class (counted or not), i.e. boxes on background.
+annotated box of any class (counted or not), i.e. boxes on background. A second table gives the
+box size errors of each labeler's boxes matched to vehicles at BEV IoU >= 0.3 within 40 m of the
+sensor (the part of the region with |x| <= 40 m), over all, moving and static vehicles
+(:class:`oyster.metrics.box_error.BoxErrors`: medians of |Δl|, |Δw|, |Δyaw| after writing both
+boxes with l >= w, and the share off by > 45°).
 
 A ground-truth box is *moving* when its track's world-frame centre moves faster than
 ``--moving-speed`` (0.5 m/s) between the neighbouring frames where the track is annotated
@@ -53,12 +57,22 @@ KEYS = (("R@IoU0.3", "recall@iou0.3"), ("R@IoU0.5", "recall@iou0.5"),
 
 
 def parse_labeler(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"pp_score:keep=ephemeral,k=50"`` -> ``("pp_score", {"keep": "ephemeral", "k": 50})``."""
+    """``"pp_score:keep=ephemeral,region=[-80,80,-40,40]"`` -> ``("pp_score", {...})``.
+
+    Items are split at the commas outside brackets, so list values keep theirs.
+    """
     import yaml
 
     name, _, rest = spec.partition(":")
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(rest):
+        depth += {"[": 1, "{": 1, "]": -1, "}": -1}.get(ch, 0)
+        if ch == "," and depth == 0:
+            items.append(rest[start:i])
+            start = i + 1
+    items.append(rest[start:])
     params: dict[str, Any] = {}
-    for item in filter(None, rest.split(",")):
+    for item in filter(None, items):
         key, eq, value = item.partition("=")
         if not eq:
             raise SystemExit(f"--labelers {spec!r}: expected KEY=VALUE, got {item!r}")
@@ -132,6 +146,32 @@ def clutter_share(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None
             total += len(b)
             background += int((best < 0.1).sum())
     return 100.0 * background / total if total else float("nan")
+
+
+def near_box_errors(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
+                    motion: dict[str, list[np.ndarray | None]], subset: str,
+                    region: Any) -> dict[str, float] | None:
+    """``BoxErrors`` (vehicles, IoU 0.3, every box) over the part of ``region`` with |x| <= 40 m.
+
+    ``subset``: "all", or "moving" / "static" (the ground truth of the other kind left out);
+    None when the ground truth has no motion flags.
+    """
+    from oyster.metrics.box_error import BoxErrors
+    from oyster.structures import Region
+
+    near = Region(max(region.x_min, -40.0), min(region.x_max, 40.0), region.y_min, region.y_max)
+    errors = BoxErrors(iou=0.3, region=near)
+    for log_id, frames in preds.items():
+        for i, g in enumerate(gt[log_id]):
+            if g is None:
+                continue
+            if subset != "all":
+                flags = motion[log_id][i]
+                if flags is None:
+                    return None
+                g = g[flags == (1 if subset == "moving" else 0)]
+            errors.update(frames[i], g)
+    return errors.compute()
 
 
 def score(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
@@ -317,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.config}: logs {', '.join(logs)}; {n_frames} frames with ground truth; counted "
           f"GT boxes: " + ", ".join(f"{s} {counts[s]}" for s in SUBSETS))
 
-    rows = []
+    rows, sizes = [], []
     for spec in args.labelers:
         name, given = parse_labeler(spec)
         params = labeler_params_for(cfg, name, given)
@@ -337,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
             a, b = results["all"][key], ref[key]
             assert abs(a - b) < 1e-6 or (np.isnan(a) and np.isnan(b)), (spec, key, a, b)
         rows.append((spec, n_boxes, clutter_share(preds, gt, region), dt, results))
+        sizes += [(spec, subset, near_box_errors(preds, gt, motion, subset, region))
+                  for subset in SUBSETS]
         if args.cluster_stats and hasattr(labeler, "cluster_window"):
             for log in logs:
                 stats = cluster_stats(labeler, source, log)
@@ -358,6 +400,17 @@ def main(argv: list[str] | None = None) -> int:
                 vals.append(f"{100 * res.get(f'recall@iou0.3/{bucket}', float('nan')):.1f}")
             print(f"| {spec} | {subset} | " + " | ".join(vals)
                   + f" | {n_boxes:.1f} | {clutter:.1f} | {dt:.2f} |")
+    if sizes:
+        print("\nBox sizes of the boxes matched to vehicles at IoU >= 0.3 within 40 m (medians)")
+        print("\n| labeler | GT subset | matched | \\|Δl\\| m | \\|Δw\\| m | \\|Δyaw\\| ° "
+              "| \\|Δyaw\\| > 45° % | l m | GT l m |"
+              "\n|---|---|---|---|---|---|---|---|---|")
+        for spec, subset, e in sizes:
+            if e is None:
+                continue
+            print(f"| {spec} | {subset} | {e['box/matched']:.0f} | {e['box/abs_dl']:.2f} | "
+                  f"{e['box/abs_dw']:.2f} | {e['box/abs_dyaw_deg']:.1f} | "
+                  f"{100 * e['box/dyaw_over_45']:.1f} | {e['box/l']:.2f} | {e['box/gt_l']:.2f} |")
     if args.filter_gt is not None:
         _, given = parse_labeler(f"pp_score:{args.filter_gt}")
         print(f"\nMODEST's persistence filter on the counted GT boxes "

@@ -22,6 +22,13 @@ def _seed_recall():
     return mod
 
 
+def test_parse_labeler_keeps_the_commas_of_list_values():
+    mod = _seed_recall()
+    assert mod.parse_labeler("dbscan") == ("dbscan", {})
+    assert mod.parse_labeler("pp_score:keep=ephemeral,region=[-80, 80,-40,40],k=50") == (
+        "pp_score", {"keep": "ephemeral", "region": [-80, 80, -40, 40], "k": 50})
+
+
 def test_clutter_share_by_hand():
     from oyster.structures import Region
 
@@ -52,6 +59,11 @@ def test_main_prints_recall_clutter_and_the_filter_on_the_ground_truth(capsys):
     assert all(0.0 <= float(c) <= 100.0 for c in cells[:5])
     assert cells[5] == "nan"  # the smoke region ends at 20 m: no 40-80 m ground truth
     assert 0.0 <= float(cells[7]) <= 100.0
+    sizes = {m.group(1): int(m.group(2)) for m in re.finditer(
+        r"^\| dbscan \| (all|moving|static) \| (\d+) \| ([0-9.]+|nan) \|", out, re.M)}
+    # box sizes of the matched vehicles: the moving and the static ones make up all of them
+    assert set(sizes) == {"all", "moving", "static"} and sizes["all"] > 0
+    assert sizes["moving"] + sizes["static"] <= sizes["all"]
     shares = {float(m.group(1)): m.group(2) for m in
               re.finditer(r"^\| ([0-9.]+) \| (.*) \|$", out, re.M)}
     assert set(shares) == {0.7, 1.5}
