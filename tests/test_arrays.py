@@ -1,9 +1,9 @@
-"""``oyster._arrays.take_rows``: the rows fancy indexing gives, faster."""
+"""``oyster._arrays``: take_rows (the rows fancy indexing gives), run_starts, sorted_unique."""
 
 import numpy as np
 import pytest
 
-from oyster._arrays import sorted_unique, take_rows
+from oyster._arrays import run_starts, sorted_unique, take_rows
 
 
 @pytest.mark.parametrize("shape", [(0, 3), (1, 3), (7, 3), (50, 8), (20,), (6, 2, 2)])
@@ -42,3 +42,14 @@ def test_sorted_unique_equals_np_unique(dtype):
         got = sorted_unique(values)
         assert got.dtype == values.dtype
         np.testing.assert_array_equal(got, np.unique(values))
+
+
+def test_run_starts_by_hand_and_against_np_unique():
+    np.testing.assert_array_equal(run_starts(np.array([3, 3, 5, 7, 7, 7, 2])),
+                                  [True, False, True, True, False, False, True])
+    assert run_starts(np.zeros(0, np.int64)).shape == (0,)
+    assert run_starts(np.array([4.0])).tolist() == [True]
+    rng = np.random.default_rng(3)
+    s = np.sort(rng.integers(0, 40, 500))
+    _, first = np.unique(s, return_index=True)
+    np.testing.assert_array_equal(np.flatnonzero(run_starts(s)), first)

@@ -167,3 +167,13 @@ def test_subset_reuses_the_superset_search_exactly(seed):
     # Index-array subsets and an empty subset work too.
     np.testing.assert_array_equal(first.subset(np.flatnonzero(keep)).core, sub.core)
     assert cluster_labels(first.subset(np.zeros(len(pts), bool))).shape == (0,)
+
+
+def test_renumber_by_first_appearance_and_its_id_range():
+    from oyster.labelers.cluster import _renumber
+
+    got = _renumber(np.array([4, -1, 4, 0, 2, 0, -1, 5], np.int64))
+    np.testing.assert_array_equal(got, [0, -1, 0, 1, 2, 1, -1, 3])
+    np.testing.assert_array_equal(_renumber(np.full(3, -1, np.int64)), [-1, -1, -1])
+    with pytest.raises(ValueError, match="cluster id 9"):
+        _renumber(np.array([9, 0, 1], np.int64))  # ids must be below the number of points

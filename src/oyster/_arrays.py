@@ -1,7 +1,9 @@
 """Array helpers for the hot numpy paths (labelers, plane fits, voxelisation).
 
 ``sorted_unique(values)`` is ``np.unique(values)`` of a 1-D array by one sort and a mask, 4x
-faster on numpy 2.x (52k voxel keys: 0.77 vs 2.96 ms). ``take_rows(a, index)`` is ``a[index]``
+faster on numpy 2.x (52k voxel keys: 0.77 vs 2.96 ms); the mask is ``run_starts(sorted)``, the
+first element of each run of equal values, which the labelers and the tracker also cut their
+sorted records with. ``take_rows(a, index)`` is ``a[index]``
 along the first axis for a 1-D boolean mask or integer index: on numpy 2.x fancy indexing of the
 rows of a 2-D array, and boolean masks on any array, go through a slow generic path, and
 ``np.take`` / ``np.compress`` give the same rows 3-5x faster (48k x 3 float64 points: a boolean
@@ -34,13 +36,19 @@ def take_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     return a.take(index, axis=0)
 
 
+def run_starts(sorted_values: np.ndarray) -> np.ndarray:
+    """``(N,) bool``: True at the first element of each run of equal values of a 1-D array
+    (sorted, or at least grouped); all False for an empty one."""
+    first = np.empty(len(sorted_values), bool)
+    first[:1] = True
+    np.not_equal(sorted_values[1:], sorted_values[:-1], out=first[1:])
+    return first
+
+
 def sorted_unique(values: np.ndarray) -> np.ndarray:
     """The distinct values of a 1-D array, ascending: ``np.unique(values)`` (NaN-free input)."""
     s = np.sort(np.asarray(values).reshape(-1))
-    first = np.empty(len(s), bool)
-    first[:1] = True
-    np.not_equal(s[1:], s[:-1], out=first[1:])
-    return s[first]
+    return s[run_starts(s)]
 
 
-__all__ = ["sorted_unique", "take_rows"]
+__all__ = ["run_starts", "sorted_unique", "take_rows"]

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from oyster._arrays import take_rows
+from oyster._arrays import run_starts, take_rows
 from oyster.labelers.boxfit import fit_lshape_batch
 from oyster.structures import Boxes
 
@@ -55,7 +55,7 @@ def boxes_from_clusters(
     order = order[np.argsort(labels[order], kind="stable")]
     lab = labels[order]
     pts = take_rows(np.asarray(points, dtype=np.float64), order)
-    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    starts = np.flatnonzero(run_starts(lab))
     ids = lab[starts]
     top = np.full(k, -np.inf)
     bottom = np.full(k, np.inf)

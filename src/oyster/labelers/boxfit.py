@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from oyster._arrays import take_rows
+from oyster._arrays import run_starts, take_rows
 from oyster.errors import DataError
 from oyster.geometry.transforms import wrap_angle
 
@@ -104,7 +104,7 @@ def fit_lshape_batch(
         order = np.flatnonzero(keep)
         order = order[np.argsort(labels[order], kind="stable")]
         lab, p = labels[order], take_rows(pts, order)
-    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    starts = np.flatnonzero(run_starts(lab))
     ids = lab[starts]
     counts = np.diff(np.append(starts, len(lab)))
     # Centre each cluster first: projections stay small, so the float64 sums are accurate.

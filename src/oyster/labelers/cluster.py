@@ -37,7 +37,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from oyster._arrays import take_rows
+from oyster._arrays import run_starts, take_rows
 from oyster.labelers.grid import _linear_key, _lookup, _sorted_runs
 from oyster.labelers.neighbourhood import (
     Neighbourhood,
@@ -228,8 +228,7 @@ def graph_dbscan(
     ab, bb, wb = a[bc], b[bc], w[bc]
     order = np.lexsort((wb, bb))
     ab, bb = ab[order], bb[order]
-    head = np.ones(len(bb), bool)
-    head[1:] = bb[1:] != bb[:-1]
+    head = run_starts(bb)
     labels[bb[head]] = labels[ab[head]]
     return _renumber(labels)
 
@@ -263,19 +262,19 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _renumber(labels: np.ndarray) -> np.ndarray:
-    """Cluster ids renumbered 0..K-1 by first appearance; -1 stays -1."""
+    """Cluster ids renumbered 0..K-1 by first appearance; -1 stays -1.
+
+    The ids must lie below ``len(labels)`` (the callers pass connected-component ids of the
+    points, or -1): a table over the ids replaces a sort of the points.
+    """
     out = labels.copy()
     valid = np.flatnonzero(labels >= 0)
     if len(valid) == 0:
         return out
     lab = labels[valid]
     top = int(lab.max()) + 1
-    if top > 4 * len(labels) + 1024:  # sparse ids: sort them instead of a table of every id
-        ids, first = np.unique(lab, return_index=True)
-        rank = np.empty(len(ids), np.int64)
-        rank[np.argsort(first, kind="stable")] = np.arange(len(ids))
-        out[valid] = rank[np.searchsorted(ids, lab)]
-        return out
+    if top > len(labels):
+        raise ValueError(f"_renumber: cluster id {top - 1} >= the {len(labels)} points")
     # The first point of every id (a scatter-min, no sort of the points), then the ids ranked.
     first = np.full(top, len(labels), np.int64)
     np.minimum.at(first, lab, valid)

@@ -20,6 +20,7 @@ import threading
 
 import numpy as np
 
+from oyster._arrays import run_starts
 from oyster.errors import DataError
 
 # Cells are shrunk by this relative amount so that float rounding in the binning can never put two
@@ -46,10 +47,7 @@ def _sorted_runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(order, starts, run_id)``: an argsort of ``keys``, the start of each run of equal
     keys in sorted order, and the run index of every element (in input order)."""
     order = np.argsort(keys)
-    sk = keys[order]
-    first = np.empty(len(sk), bool)
-    first[:1] = True
-    np.not_equal(sk[1:], sk[:-1], out=first[1:])
+    first = run_starts(keys[order])
     run = np.empty(len(keys), np.int64)
     run[order] = np.cumsum(first) - 1
     return order, np.flatnonzero(first), run

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from oyster._arrays import take_rows
+from oyster._arrays import run_starts, take_rows
 from oyster.errors import ConfigError
 from oyster.registry import TRACKERS
 from oyster.tracking.candidates import DENSE_PAIRS as DENSE_PAIRS
@@ -416,10 +416,7 @@ def _collect(rec_f: np.ndarray, rec_i: np.ndarray) -> list[Tracklet]:
     # contiguous columns, sliced by every tracklet
     frame, det, n = rec_i[:, _FRAME].copy(), rec_i[:, _DET].copy(), rec_i[:, _LEN].copy()
     bev, conf = np.ascontiguousarray(rec_f[:, :5]), rec_f[:, _CONF].copy()
-    new = np.empty(len(tid), bool)
-    new[0] = True
-    np.not_equal(tid[1:], tid[:-1], out=new[1:])
-    starts = new.nonzero()[0]
+    starts = run_starts(tid).nonzero()[0]
     ends = np.append(starts[1:], len(tid))
     return [
         Tracklet(t, frame[s:e], det[s:e], bev[s:e], conf[s:e], n[s:e])
