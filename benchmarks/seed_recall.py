@@ -134,18 +134,42 @@ def clutter_share(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None
     from oyster.geometry import bev_iou
 
     total = background = 0
+    for b, g in frame_pairs(preds, gt):
+        b = b[region.contains(np.column_stack([b.x, b.y]))]
+        if not len(b):
+            continue
+        best = bev_iou(b.bev, g.bev).max(axis=1) if len(g) else np.zeros(len(b))
+        total += len(b)
+        background += int((best < 0.1).sum())
+    return 100.0 * background / total if total else float("nan")
+
+
+def subset_gt(g: Boxes, flags: np.ndarray | None, subset: str) -> Boxes | None:
+    """``g`` with the boxes outside ``subset`` ("all", "moving", "static") flagged ``ignore``
+    (neither a hit nor a false positive); None when a subset is asked and ``flags`` is None."""
+    if subset == "all":
+        return g
+    if flags is None:
+        return None
+    ignore = g.ignore if g.ignore is not None else np.zeros(len(g), bool)
+    return g.with_columns(ignore=ignore | (flags != (1 if subset == "moving" else 0)))
+
+
+def frame_pairs(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
+                motion: dict[str, list[np.ndarray | None]] | None = None,
+                subset: str = "all") -> list[tuple[Boxes, Boxes]] | None:
+    """``(boxes, ground truth)`` of every frame with ground truth, the ground truth restricted to
+    ``subset`` (:func:`subset_gt`); None when a subset is asked and a frame has no motion flags."""
+    out = []
     for log_id, frames in preds.items():
         for i, g in enumerate(gt[log_id]):
             if g is None:
                 continue
-            b = frames[i]
-            b = b[region.contains(np.column_stack([b.x, b.y]))]
-            if not len(b):
-                continue
-            best = bev_iou(b.bev, g.bev).max(axis=1) if len(g) else np.zeros(len(b))
-            total += len(b)
-            background += int((best < 0.1).sum())
-    return 100.0 * background / total if total else float("nan")
+            g = subset_gt(g, None if motion is None else motion[log_id][i], subset)
+            if g is None:
+                return None
+            out.append((frames[i], g))
+    return out
 
 
 def near_box_errors(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
@@ -153,24 +177,19 @@ def near_box_errors(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | No
                     region: Any) -> dict[str, float] | None:
     """``BoxErrors`` (vehicles, IoU 0.3, every box) over the part of ``region`` with |x| <= 40 m.
 
-    ``subset``: "all", or "moving" / "static" (the ground truth of the other kind left out);
-    None when the ground truth has no motion flags.
+    ``subset``: "all", or "moving" / "static" (:func:`subset_gt`); None when the ground truth
+    has no motion flags.
     """
     from oyster.metrics.box_error import BoxErrors
     from oyster.structures import Region
 
     near = Region(max(region.x_min, -40.0), min(region.x_max, 40.0), region.y_min, region.y_max)
     errors = BoxErrors(iou=0.3, region=near)
-    for log_id, frames in preds.items():
-        for i, g in enumerate(gt[log_id]):
-            if g is None:
-                continue
-            if subset != "all":
-                flags = motion[log_id][i]
-                if flags is None:
-                    return None
-                g = g[flags == (1 if subset == "moving" else 0)]
-            errors.update(frames[i], g)
+    pairs = frame_pairs(preds, gt, motion, subset)
+    if pairs is None:
+        return None
+    for b, g in pairs:
+        errors.update(b, g)
     return errors.compute()
 
 
@@ -181,28 +200,13 @@ def score(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
     from oyster.metrics import DetectionMetrics
 
     metric = DetectionMetrics(region=region, max_detections=max_detections, sync_on_compute=False)
-    used = False
-    for log_id, frames in preds.items():
-        p_list, t_list = [], []
-        for i, g in enumerate(gt[log_id]):
-            if g is None:
-                continue
-            if subset != "all":
-                flags = motion[log_id][i]
-                if flags is None:
-                    return None
-                want = 1 if subset == "moving" else 0
-                ignore = (g.ignore if g.ignore is not None else np.zeros(len(g), bool))
-                g = g.with_columns(ignore=ignore | (flags != want))
-            b = frames[i]
-            if "score" not in b:
-                b = b.with_columns(score=np.ones(len(b), np.float32))
-            p_list.append(b)
-            t_list.append(g)
-        if p_list:
-            metric.update(p_list, t_list)
-            used = True
-    return {k: float(v) for k, v in metric.compute().items()} if used else None
+    pairs = frame_pairs(preds, gt, motion, subset)
+    if not pairs:
+        return None
+    scored = [b if "score" in b else b.with_columns(score=np.ones(len(b), np.float32))
+              for b, _ in pairs]
+    metric.update(scored, [g for _, g in pairs])
+    return {k: float(v) for k, v in metric.compute().items()}
 
 
 def cluster_stats(labeler: Any, source: Any, log_id: str) -> dict[str, float]:

@@ -2,27 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 
+from _benchmarks import load_benchmark
 from oyster.labelstore import LabelStore
 from oyster.structures import Boxes
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("oracle_geometry",
-                                                  REPO / "benchmarks" / "oracle_geometry.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
 
 def test_replace_matched_by_hand(tmp_path):
-    mod = _module()
+    mod = load_benchmark("oracle_geometry")
     short_car = [10.3, 0.0, 3.6, 1.7, 0.05]  # IoU ~0.7 with the car: replaced
     bush = [20.0, 5.0, 1.0, 1.0, 0.0]  # matches nothing: kept
     on_ignored = [30.0, -3.0, 1.0, 0.8, 0.0]  # only an ignored box there: kept

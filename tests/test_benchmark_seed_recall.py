@@ -2,28 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
 from pathlib import Path
 
 import numpy as np
 
+from _benchmarks import load_benchmark
 from oyster.structures import Boxes
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = str(REPO / "configs" / "smoke.yaml")
 
 
-def _seed_recall():
-    spec = importlib.util.spec_from_file_location("seed_recall",
-                                                  REPO / "benchmarks" / "seed_recall.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_parse_labeler_keeps_the_commas_of_list_values():
-    mod = _seed_recall()
+    mod = load_benchmark("seed_recall")
     assert mod.parse_labeler("dbscan") == ("dbscan", {})
     assert mod.parse_labeler("pp_score:keep=ephemeral,region=[-80, 80,-40,40],k=50") == (
         "pp_score", {"keep": "ephemeral", "region": [-80, 80, -40, 40], "k": 50})
@@ -32,7 +24,7 @@ def test_parse_labeler_keeps_the_commas_of_list_values():
 def test_clutter_share_by_hand():
     from oyster.structures import Region
 
-    mod = _seed_recall()
+    mod = load_benchmark("seed_recall")
     region = Region(0.0, 20.0, -10.0, 10.0)
     gt = Boxes.from_bev(np.array([[5.0, 0.0, 4.0, 2.0, 0.0]]))
     on_object = [5.2, 0.1, 4.0, 2.0, 0.0]
@@ -48,7 +40,7 @@ def test_clutter_share_by_hand():
 
 
 def test_main_prints_recall_clutter_and_the_filter_on_the_ground_truth(capsys):
-    mod = _seed_recall()
+    mod = load_benchmark("seed_recall")
     assert mod.main(["--config", SMOKE, "--labelers", "dbscan", "--filter-gt",
                      "--cuts", "0.7", "1.5"]) == 0
     out = capsys.readouterr().out

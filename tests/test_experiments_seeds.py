@@ -3,7 +3,6 @@ and the reproduction page on fabricated per-seed metrics."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import types
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from _benchmarks import load_benchmark
 from oyster.cli import main
 from oyster.selftrain import aggregate as agg
 from oyster.selftrain.aggregate import RANGES, Claim, check_claims, mean_std
@@ -363,16 +363,8 @@ def test_seeds_vary_the_training_not_the_data_and_a_rerun_with_more_seeds_resume
 # ------------------------------------------------------------------- the reproduction page
 
 
-def _reproduce():
-    spec = importlib.util.spec_from_file_location("reproduce", REPO / "benchmarks" /
-                                                  "reproduce.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_reproduce_page_shows_mean_std_n_and_the_claims(tmp_path, capsys):
-    rep = _reproduce()
+    rep = load_benchmark("reproduce")
     out, doc = tmp_path / "runs", tmp_path / "docs" / "results.md"
     results = {}
     for suite, values in (("baselines", BASE_VALUES), ("ablation", ABL_VALUES)):
@@ -409,7 +401,7 @@ def test_reproduce_page_shows_mean_std_n_and_the_claims(tmp_path, capsys):
 def test_reproduce_single_seed_page_still_works(tmp_path):
     from oyster.selftrain.experiments import write_comparison
 
-    rep = _reproduce()
+    rep = load_benchmark("reproduce")
     out, doc = tmp_path / "runs", tmp_path / "results.md"
     runs, rows = plan("baselines", None, base_rounds=3)
     _fabricate(out / "baselines", "baselines", BASE_VALUES)
