@@ -36,7 +36,8 @@ PLAIN_SETTINGS = {"tracking": False, "short_filter": False, "long_refine": "neve
 def replace_matched(store_root: Path, gt_of_log, iou: float = 0.3) -> tuple[int, int]:
     """Rewrite every log of the label store at ``store_root`` with matched boxes set to their GT.
 
-    ``gt_of_log(log_id)`` gives one ground-truth ``Boxes`` (with ``ignore``) or None per frame.
+    ``gt_of_log(log_id)`` gives one ground-truth ``Boxes`` (with ``ignore``) or None per frame
+    index. The file's rows are rewritten in place (same order, metadata and other columns).
     Returns (labels replaced, labels in all).
     """
     import pyarrow as pa
@@ -46,27 +47,26 @@ def replace_matched(store_root: Path, gt_of_log, iou: float = 0.3) -> tuple[int,
     from oyster.metrics.box_error import match_by_iou
 
     store = LabelStore(store_root)
+    names = ("x", "y", "l", "w", "yaw")
     changed = total = 0
     for log in store.logs():
-        gt, frames = gt_of_log(log), store.read(log)
+        gt = gt_of_log(log)
         table = store.read_table(log)
         row_frame = table.column("frame").to_numpy()
-        names = ("x", "y", "l", "w", "yaw")
-        cols = {k: table.column(k).to_numpy().astype(np.float32) for k in names}
-        for i, boxes in enumerate(frames):
-            rows = np.flatnonzero(row_frame == i)  # the frame's rows, in the order read() gives
-            total += len(rows)
-            if gt[i] is None or not len(boxes):
+        cols = np.stack([table.column(k).to_numpy().astype(np.float32) for k in names], axis=1)
+        total += len(cols)
+        for frame in np.unique(row_frame).tolist():
+            if gt[frame] is None:
                 continue
-            g = gt[i][~gt[i].ignore]
-            match = match_by_iou(boxes.bev, np.ones(len(boxes)), g.bev, iou)
+            rows = np.flatnonzero(row_frame == frame)
+            g = gt[frame][~gt[frame].ignore]
+            match = match_by_iou(cols[rows], np.ones(len(rows)), g.bev, iou)
             hit = match >= 0
-            for j, k in enumerate(names):
-                cols[k][rows[hit]] = g.bev[match[hit], j]
+            cols[rows[hit]] = g.bev[match[hit]]
             changed += int(hit.sum())
-        for k in names:
+        for j, k in enumerate(names):
             table = table.set_column(table.column_names.index(k), k,
-                                     pa.array(cols[k], table.schema.field(k).type))
+                                     pa.array(cols[:, j], table.schema.field(k).type))
         pq.write_table(table, store.path(log))
     return changed, total
 

@@ -144,6 +144,16 @@ def clutter_share(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None
     return 100.0 * background / total if total else float("nan")
 
 
+def subset_mask(flags: np.ndarray | None, subset: str, n: int) -> np.ndarray:
+    """``(n,) bool``: the boxes in ``subset`` ("all", "moving", "static") by their motion flags
+    (:func:`moving_flags`: 1, 0, -1 unknown); without flags only "all" holds any."""
+    if subset == "all":
+        return np.ones(n, bool)
+    if flags is None:
+        return np.zeros(n, bool)
+    return flags == (1 if subset == "moving" else 0)
+
+
 def subset_gt(g: Boxes, flags: np.ndarray | None, subset: str) -> Boxes | None:
     """``g`` with the boxes outside ``subset`` ("all", "moving", "static") flagged ``ignore``
     (neither a hit nor a false positive); None when a subset is asked and ``flags`` is None."""
@@ -152,7 +162,7 @@ def subset_gt(g: Boxes, flags: np.ndarray | None, subset: str) -> Boxes | None:
     if flags is None:
         return None
     ignore = g.ignore if g.ignore is not None else np.zeros(len(g), bool)
-    return g.with_columns(ignore=ignore | (flags != (1 if subset == "moving" else 0)))
+    return g.with_columns(ignore=ignore | ~subset_mask(flags, subset, len(g)))
 
 
 def frame_pairs(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
@@ -261,8 +271,8 @@ def filter_gt_shares(cfg: Any, source: Any, logs: list[str], gt: dict[str, list[
 
     ``counted(g)`` is the ``(M,)`` bool mask of the boxes the metrics count (the evaluation rule
     already ignores boxes without points); a box without non-ground points is kept, as the
-    filter keeps it. The filter's PP
-    scores are computed once per frame (a temporary score cache) and every cut reuses them.
+    filter keeps it. The filter's PP scores are computed once per frame (a temporary score
+    cache) and every cut reuses them.
     """
     from oyster.labelers.persistence import persistence_filter
     from oyster.labelers.score_cache import ScoreCache
@@ -286,16 +296,12 @@ def filter_gt_shares(cfg: Any, source: Any, logs: list[str], gt: dict[str, list[
                                          threshold=cut, score_cache=cache)
                 for i, b, k in zip(frames, boxes, out, strict=True):
                     flags = motion[log][i]
-                    g = gt[log][i]
-                    flag_of = ({} if flags is None else
-                               dict(zip(g.track_id.tolist(), flags.tolist(), strict=True)))
-                    kept_ids = set(k.track_id.tolist())
-                    for tid in b.track_id.tolist():
-                        state = flag_of.get(tid, -1)
-                        for subset in SUBSETS:
-                            if subset == "all" or state == (1 if subset == "moving" else 0):
-                                kept[cut][subset][0] += tid in kept_ids
-                                kept[cut][subset][1] += 1
+                    flags = None if flags is None else flags[counted(gt[log][i])]
+                    was_kept = np.isin(b.track_id, k.track_id)
+                    for subset in SUBSETS:
+                        mask = subset_mask(flags, subset, len(b))
+                        kept[cut][subset][0] += int((was_kept & mask).sum())
+                        kept[cut][subset][1] += int(mask.sum())
     rows = []
     for cut in cuts:
         cells = [f"{100 * k / n:.1f} ({k}/{n})" if n else "-"
@@ -354,8 +360,8 @@ def main(argv: list[str] | None = None) -> int:
                 if g is None:
                     continue
                 keep = counted(g)
-                if subset != "all" and motion[log][i] is not None:
-                    keep &= motion[log][i] == (1 if subset == "moving" else 0)
+                if motion[log][i] is not None:
+                    keep &= subset_mask(motion[log][i], subset, len(g))
                 c += int(keep.sum())
         counts[subset] = c
     print(f"{args.config}: logs {', '.join(logs)}; {n_frames} frames with ground truth; counted "
