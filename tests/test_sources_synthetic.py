@@ -11,7 +11,7 @@ from oyster import ConfigError, DataError, Frame
 from oyster.data.sources import SyntheticSource, build_source
 from oyster.data.sources.base import count_points_in_boxes
 from oyster.data.sources.raycast import GROUND, NO_HIT, RayGrid, cast, cast_reference
-from oyster.data.sources.scene import Road, actor_parts
+from oyster.data.sources.scene import VEHICLE_SHAPES, Road, actor_parts
 from oyster.data.sources.sensor import infer_beam, pandar64
 from oyster.geometry.transforms import invert_rigid, is_rigid
 from oyster.registry import SOURCES
@@ -129,10 +129,11 @@ def test_road_arc_geometry():
     np.testing.assert_allclose([x[0], y[0], th[0]], [12.0, -2.0, 0.0])
 
 
-def test_actor_parts_inside_actor_box():
+@pytest.mark.parametrize("shape", sorted(VEHICLE_SHAPES))
+def test_actor_parts_inside_actor_box(shape):
     boxes = np.array([[5.0, 2.0, 0.75, 4.5, 1.8, 1.5, 0.3], [1.0, -3.0, 0.9, 0.6, 0.6, 1.8, -2.0],
                       [0.0, 9.0, 1.2, 10.0, 2.5, 3.0, 1.0], [4.0, 4.0, 0.85, 1.8, 0.7, 1.7, 2.5]])
-    parts, owner = actor_parts(boxes, np.array([0, 2, 1, 3]))
+    parts, owner = actor_parts(boxes, np.array([0, 2, 1, 3]), vehicle_shape=shape)
     assert sorted(set(owner)) == [0, 1, 2, 3]
     # Corners of each part, tested inside the owner's box (points-in-box with a tiny margin).
     for p, o in zip(parts, owner, strict=True):
@@ -143,6 +144,65 @@ def test_actor_parts_inside_actor_box():
         big = boxes[o].copy()
         big[3:6] += 1e-6
         assert count_points_in_boxes(corners, big[None])[0] == 8
+
+
+def _plan_view(parts: np.ndarray):
+    """Union of the parts' BEV rectangles (shapely)."""
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    polys = []
+    for cx, cy, _, l, w, _, yaw in parts:
+        c, s = math.cos(yaw), math.sin(yaw)
+        corners = [(cx + c * a * l / 2 - s * b * w / 2, cy + s * a * l / 2 + c * b * w / 2)
+                   for a, b in ((1, 1), (-1, 1), (-1, -1), (1, -1))]
+        polys.append(Polygon(corners))
+    return unary_union(polys)
+
+
+@pytest.mark.parametrize("shape", sorted(VEHICLE_SHAPES))
+def test_car_parts_fill_the_shrunk_box_exactly(shape):
+    # The ground-truth box is tight: the parts' union spans the actor box less the inset on every
+    # side but the bottom, in length, width and height, whatever the template.
+    box = np.array([[0.0, 0.0, 0.75, 4.6, 1.9, 1.5, 0.0]])
+    parts, _ = actor_parts(box, np.array([0]), inset=0.04, vehicle_shape=shape)
+    x0, y0, x1, y1 = _plan_view(parts).bounds
+    np.testing.assert_allclose([x0, y0, x1, y1], [-2.26, -0.91, 2.26, 0.91], atol=1e-9)
+    top = (parts[:, 2] + parts[:, 5] / 2).max()
+    bottom = (parts[:, 2] - parts[:, 5] / 2).min()
+    np.testing.assert_allclose(top, 1.46, atol=1e-9)  # 1.5 m less the 0.04 m inset
+    assert bottom > 0.15  # ground clearance
+
+
+def test_rounded_car_has_rounded_corners_and_cuboid_has_not():
+    # A 4.6 x 1.9 m car: the rounded body leaves its plan-view corners empty (the ends reach
+    # 0.44 l in the outer tenth of the width, full length in the middle); the cuboid fills them.
+    box = np.array([[0.0, 0.0, 0.75, 4.6, 1.9, 1.5, 0.0]])
+    rounded = _plan_view(actor_parts(box, np.array([0]), vehicle_shape="rounded")[0])
+    cuboid = _plan_view(actor_parts(box, np.array([0]), vehicle_shape="cuboid")[0])
+    from shapely.geometry import Point
+
+    corner = Point(0.49 * 4.6 - 0.04, 0.46 * 1.9 - 0.04)
+    middle = Point(0.49 * 4.6 - 0.04, 0.0)
+    assert cuboid.covers(corner) and cuboid.covers(middle)
+    assert not rounded.covers(corner) and rounded.covers(middle)
+    assert rounded.area < cuboid.area - 0.2  # m²: the four corners removed
+
+
+def test_vehicle_shape_option():
+    with pytest.raises(ConfigError, match="vehicle_shape must be one of"):
+        SyntheticSource(num_logs=1, frames_per_log=1, vehicle_shape="boxy")
+    with pytest.raises(ValueError, match="vehicle_shape"):
+        actor_parts(np.zeros((1, 7)), np.array([0]), vehicle_shape="boxy")
+    a = SyntheticSource(num_logs=1, frames_per_log=2, seed=3, gt_min_points=0)
+    b = SyntheticSource(num_logs=1, frames_per_log=2, seed=3, gt_min_points=0,
+                        vehicle_shape="cuboid")
+    assert a._cache_key() != b._cache_key()
+    fa, fb = a.frame("synth-000", 1), b.frame("synth-000", 1)
+    # The same scene and ground truth (the shape is not part of the scene draw), other returns.
+    np.testing.assert_array_equal(fa.gt.track_id, fb.gt.track_id)
+    np.testing.assert_array_equal(fa.gt.bev, fb.gt.bev)
+    assert len(fa.points) != len(fb.points)
 
 
 # ------------------------------------------------------------------------------ the source

@@ -4,8 +4,9 @@ A :class:`Scene` is one log's world: a road of constant curvature with lanes, a 
 parking lanes and sidewalks; the ego driving along one lane; actors (vehicles, pedestrians,
 cyclists) that are parked, standing or moving along the road; and static background (building
 blocks, street lights, traffic signs, trees, bushes, small street furniture). Everything is an
-oriented box: actors are made of a few part boxes (a car's body and cabin, a pedestrian's legs,
-torso and head, a bicycle and its rider) and their ground-truth box encloses the parts.
+oriented box: actors are made of a few part boxes (a car's rounded body, sill and tapering
+cabin, a pedestrian's legs, torso and head, a bicycle and its rider) and their ground-truth box
+encloses the parts.
 
 World frame: the road starts at the origin heading +x; the ground is the plane
 ``z = grade_x * x + grade_y * y``. Road coordinates ``(s, d)``: arc length along the centreline and
@@ -23,8 +24,23 @@ LABELS = ("vehicle", "pedestrian", "cyclist")
 
 # Part templates in the actor frame, as fractions of (l, w, h): centre x, centre y, bottom z, top z,
 # length, width. The ground-truth box is the actor's full (l, w, h).
-_CAR = np.array([[0.0, 0.0, 0.15, 0.60, 1.00, 1.00],      # body, above the wheels' ground clearance
-                 [-0.06, 0.0, 0.60, 1.00, 0.52, 0.90]])   # cabin
+#
+# A car's plan view is a rounded rectangle, not a box: on the real Argoverse 2 sample (28 vehicles
+# within 35 m, docs/data.md) the points at a car's ends reach 0.47 l from the centre near the middle
+# of the width but only 0.40 l in the outer tenth of it; the body below the bumper line is tucked
+# in (side points at 0.37 w, ends at 0.42 l below 0.3 h), and the greenhouse narrows to the roof
+# (0.33 w above 0.8 h). ``_CAR_ROUNDED`` builds that outline from stacked boxes: three body slabs of
+# decreasing width and increasing length give the rounded corners, a narrower sill the tuck, and
+# the cabin tapers in two steps. ``_CAR_CUBOID`` is the world of format version 1 (a body box under
+# a cabin box), kept to reproduce the tables made with it.
+_CAR_CUBOID = np.array([[0.0, 0.0, 0.15, 0.60, 1.00, 1.00],      # body, above the ground clearance
+                        [-0.06, 0.0, 0.60, 1.00, 0.52, 0.90]])   # cabin
+_CAR_ROUNDED = np.array([[0.0, 0.0, 0.15, 0.32, 0.84, 0.86],     # sill and bumpers' lower curve
+                         [0.0, 0.0, 0.32, 0.60, 1.00, 0.70],     # body: nose-to-tail centre slab
+                         [0.0, 0.0, 0.32, 0.60, 0.88, 0.90],     #   the corners' middle step
+                         [0.0, 0.0, 0.32, 0.60, 0.74, 1.00],     #   doors, the widest part
+                         [-0.10, 0.0, 0.60, 0.82, 0.58, 0.88],   # greenhouse (windows, pillars)
+                         [-0.12, 0.0, 0.82, 1.00, 0.46, 0.74]])  # roof
 _TRUCK = np.array([[-0.10, 0.0, 0.12, 1.00, 0.80, 1.00],  # cargo box
                    [0.41, 0.0, 0.12, 0.78, 0.18, 0.96]])  # cab
 _PED = np.array([[0.0, 0.0, 0.00, 0.47, 0.55, 0.65],       # legs
@@ -32,7 +48,8 @@ _PED = np.array([[0.0, 0.0, 0.00, 0.47, 0.55, 0.65],       # legs
                  [0.05, 0.0, 0.87, 1.00, 0.45, 0.40]])     # head
 _CYC = np.array([[0.0, 0.0, 0.02, 0.58, 1.00, 0.25],       # bicycle
                  [-0.12, 0.0, 0.45, 1.00, 0.30, 0.85]])    # rider
-TEMPLATES = {"car": _CAR, "truck": _TRUCK, "pedestrian": _PED, "cyclist": _CYC}
+TEMPLATES = {"car": _CAR_ROUNDED, "truck": _TRUCK, "pedestrian": _PED, "cyclist": _CYC}
+VEHICLE_SHAPES = {"rounded": _CAR_ROUNDED, "cuboid": _CAR_CUBOID}
 KINDS = ("car", "truck", "pedestrian", "cyclist")
 KIND_LABEL = {"car": "vehicle", "truck": "vehicle", "pedestrian": "pedestrian",
               "cyclist": "cyclist"}
@@ -124,14 +141,19 @@ class Scene:
         return np.stack([x, y, z, self.dims[:, 0], self.dims[:, 1], self.dims[:, 2], yaw], axis=1)
 
 
-def actor_parts(boxes: np.ndarray, kind: np.ndarray,
-                inset: float = 0.04) -> tuple[np.ndarray, np.ndarray]:
+def actor_parts(boxes: np.ndarray, kind: np.ndarray, inset: float = 0.04,
+                vehicle_shape: str = "rounded") -> tuple[np.ndarray, np.ndarray]:
     """Part boxes ``(P, 7)`` of actors ``boxes (A, 7)`` and each part's actor index ``(P,)``.
 
     The parts fill the actor's box shrunk by ``inset`` metres on every side but the bottom, so
     returns with a few centimetres of range noise still fall inside the ground-truth box (as a
-    human annotator's tight box would include them).
+    human annotator's tight box would include them). ``vehicle_shape`` picks the car template:
+    ``"rounded"`` (the default) or ``"cuboid"`` (format version 1), see ``VEHICLE_SHAPES``.
     """
+    if vehicle_shape not in VEHICLE_SHAPES:
+        raise ValueError(f"vehicle_shape must be one of {sorted(VEHICLE_SHAPES)}, got "
+                         f"{vehicle_shape!r}")
+    templates = {**TEMPLATES, "car": VEHICLE_SHAPES[vehicle_shape]}
     boxes = np.asarray(boxes, dtype=np.float64).copy()
     shrink = np.minimum(2 * inset, boxes[:, 3:5] * 0.2)
     boxes[:, 3:5] -= shrink
@@ -143,7 +165,7 @@ def actor_parts(boxes: np.ndarray, kind: np.ndarray,
         idx = np.flatnonzero(kind == ki)
         if len(idx) == 0:
             continue
-        tpl = TEMPLATES[name]
+        tpl = templates[name]
         b = boxes[idx]
         l, w, h = b[:, 3:4], b[:, 4:5], b[:, 5:6]
         px, py = tpl[None, :, 0] * l, tpl[None, :, 1] * w

@@ -23,7 +23,15 @@ import numpy as np
 from oyster.atomic import atomic_write
 from oyster.data.sources.base import Source
 from oyster.data.sources.raycast import GROUND, NO_HIT, RayGrid, cast
-from oyster.data.sources.scene import KIND_LABEL, KINDS, Scene, actor_parts, make_scene, to_ego
+from oyster.data.sources.scene import (
+    KIND_LABEL,
+    KINDS,
+    VEHICLE_SHAPES,
+    Scene,
+    actor_parts,
+    make_scene,
+    to_ego,
+)
 from oyster.data.sources.sensor import pandar64
 from oyster.errors import ConfigError
 from oyster.registry import SOURCES
@@ -32,7 +40,9 @@ from oyster.structures import Boxes, Frame
 # Timestamps: an arbitrary fixed epoch, logs one day apart, frames at the frame rate.
 _EPOCH_NS = 1_600_000_000_000_000_000
 _LOG_GAP_NS = 86_400 * 10**9
-_FORMAT_VERSION = 1  # bump when the simulator's output changes, so stale caches are not reused
+# Bump when the simulator's output changes, so stale caches are not reused. 2: rounded cars, one
+# reflectivity per actor (``vehicle_shape="cuboid"`` gives version 1's frames).
+_FORMAT_VERSION = 2
 
 
 @SOURCES.register("synthetic")
@@ -57,6 +67,11 @@ class SyntheticSource(Source):
         frame_rate: Hz.
         gt_min_points: keep ground-truth boxes with at least this many points (0 keeps all
             actors within ``max_range``).
+        vehicle_shape: ``"rounded"``: cars with rounded plan-view corners, a tucked sill and a
+            tapering cabin, the outline measured on real Argoverse 2 vehicles, and one
+            reflectivity per actor (its paint); ``"cuboid"``: format version 1's world (a body
+            box under a cabin box, one reflectivity per part box), which made the tables of
+            ``docs/results.md`` dated before 2026-12-24's change.
         cache_dir: if set, each generated frame is stored there (``.npz``, atomic writes) and read
             back on later calls, keyed by every option above.
         prefix: log id prefix.
@@ -87,6 +102,7 @@ class SyntheticSource(Source):
         cache_dir: str | None = None,
         prefix: str = "synth",
         memory_cache: int = 16,
+        vehicle_shape: str = "rounded",
     ) -> None:
         if num_logs < 1 or frames_per_log < 1:
             raise ConfigError(f"synthetic source: num_logs and frames_per_log must be >= 1, got "
@@ -101,6 +117,9 @@ class SyntheticSource(Source):
         if frame_rate <= 0 or max_range <= 0 or sensor_height <= 0:
             raise ConfigError(
                 "synthetic source: frame_rate, max_range and sensor_height must be > 0")
+        if vehicle_shape not in VEHICLE_SHAPES:
+            raise ConfigError(f"synthetic source: vehicle_shape must be one of "
+                              f"{sorted(VEHICLE_SHAPES)}, got {vehicle_shape!r}")
         self.options: dict[str, Any] = dict(
             num_logs=int(num_logs), frames_per_log=int(frames_per_log), seed=int(seed),
             vehicle_density=float(vehicle_density), pedestrian_density=float(pedestrian_density),
@@ -109,6 +128,7 @@ class SyntheticSource(Source):
             max_range=float(max_range), range_noise=float(range_noise),
             drop_prob=float(drop_prob), azimuth_step_deg=float(azimuth_step_deg),
             frame_rate=float(frame_rate), gt_min_points=int(gt_min_points), prefix=str(prefix),
+            vehicle_shape=str(vehicle_shape),
         )
         self._ids = [f"{prefix}-{i:03d}" for i in range(num_logs)]
         table = pandar64()
@@ -189,7 +209,7 @@ class SyntheticSource(Source):
         t = index / o["frame_rate"]
         pose = scene.ego_pose(np.array([t]))[0]
         actors = to_ego(scene.actor_boxes(t), pose)
-        parts, owner = actor_parts(actors, scene.kind)
+        parts, owner = actor_parts(actors, scene.kind, vehicle_shape=o["vehicle_shape"])
         static = to_ego(scene.static, pose)
         boxes = np.concatenate([parts, static])
         # Only what the sensor can reach; keeps the ray-box candidate list short.
@@ -205,8 +225,14 @@ class SyntheticSource(Source):
 
         rng = np.random.default_rng([o["seed"], i, index + 1])
         valid = np.isfinite(rng_m)
-        # Surface reflectivity: ground 0.5, actors and background drawn per box and kept fixed.
-        refl_box = np.random.default_rng([o["seed"], i, 0, 1]).uniform(0.25, 1.0, len(boxes))
+        # Surface reflectivity: ground 0.5, actors (their paint: one value for all their parts)
+        # and background boxes drawn once per log and kept fixed.
+        refl_rng = np.random.default_rng([o["seed"], i, 0, 1])
+        if o["vehicle_shape"] == "cuboid":  # version 1: one draw per part box
+            refl_box = refl_rng.uniform(0.25, 1.0, len(boxes))
+        else:
+            refl_surface = refl_rng.uniform(0.25, 1.0, len(actors) + len(static))
+            refl_box = np.concatenate([refl_surface[owner], refl_surface[len(actors):]])
         refl = np.where(hit >= 0, refl_box[np.maximum(hit, 0)], 0.5)
         # Returns fade out near the range a surface of this reflectivity can be seen at
         # (~ 1/r^2 lidar equation: reach grows with sqrt(reflectivity)).
