@@ -8,7 +8,8 @@
 
 Runs ``oyster experiments --suite baselines`` and ``--suite ablation`` (resumable run directories
 under ``--out``; running the command again continues a killed run and only rewrites the report)
-and writes ``--doc`` (``docs/results.md``) with:
+and writes ``--doc`` (default ``<out>/results.md``; pass ``--doc docs/results.md`` to publish, as
+the page's own regenerate command does: a diagnostic run must not overwrite the curated page) with:
 
 * the paper's Table 1 (baselines) and Table 3 (ablation M1-M6) filled with our numbers, each row
   next to the paper's PandaSet number (a different data set: the shapes compare, the values do
@@ -102,7 +103,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--config", default=str(ROOT / "configs" / "synthetic.yaml"))
     p.add_argument("--out", default=str(ROOT / "runs" / "reproduce"))
-    p.add_argument("--doc", default=str(ROOT / "docs" / "results.md"))
+    p.add_argument("--doc", default=None,
+                   help="the page to write, its pictures in a results/ folder beside it "
+                        "(default: <out>/results.md)")
     p.add_argument("--suites", nargs="+", default=["baselines", "ablation"],
                    choices=["baselines", "ablation"])
     p.add_argument("--quick", action="store_true", help="reduced world and schedule (minutes)")
@@ -357,7 +360,7 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
                  argv: Sequence[str]) -> Path:
     from oyster.selftrain.state import atomic_write_text
 
-    doc = Path(args.doc)
+    doc = Path(args.doc) if args.doc else Path(args.out) / "results.md"
     assets = doc.parent / "results"
     assets.mkdir(parents=True, exist_ok=True)
     out = Path(args.out)

@@ -415,6 +415,23 @@ def test_reproduce_single_seed_page_still_works(tmp_path):
     assert "| OYSTER ≥ 2 × DBSCAN + init-train | " in text and "one seed: no std" in text
 
 
+def test_reproduce_without_doc_writes_into_its_out_folder(tmp_path):
+    # A diagnostic run (no --doc) must not overwrite the curated docs/results.md.
+    from oyster.selftrain.experiments import write_comparison
+
+    rep = load_benchmark("reproduce")
+    out = tmp_path / "runs"
+    runs, rows = plan("baselines", None, base_rounds=3)
+    _fabricate(out / "baselines", "baselines", BASE_VALUES)
+    results = {"baselines": {"rows": write_comparison(out / "baselines", "baselines", rows, runs),
+                             "wall_s": 60.0}}
+    argv = ["--config", SMOKE, "--out", str(out), "--suites", "baselines"]
+    page = rep.write_report(rep.parse_args(argv), results, argv)
+    assert page == out / "results.md" and page.is_file()
+    assert (out / "results" / "baselines_recall_vs_round.png").is_file()
+    assert "| DBSCAN | synthetic (ours) | 2.0 |" in page.read_text()
+
+
 def test_run_suite_offers_the_runs_of_earlier_folders_as_seed_label_donors(tmp_path, fake_loop):
     from oyster.config import load_config
     from oyster.selftrain.experiments import run_suite
