@@ -28,11 +28,11 @@ LABELS = ("vehicle", "pedestrian", "cyclist")
 # A car's plan view is a rounded rectangle, not a box: on the real Argoverse 2 sample (28 vehicles
 # within 35 m, docs/data.md) the points at a car's ends reach 0.47 l from the centre near the middle
 # of the width but only 0.40 l in the outer tenth of it; the body below the bumper line is tucked
-# in (side points at 0.37 w, ends at 0.42 l below 0.3 h), and the greenhouse narrows to the roof
-# (0.33 w above 0.8 h). ``_CAR_ROUNDED`` builds that outline from stacked boxes: three body slabs of
-# decreasing width and increasing length give the rounded corners, a narrower sill the tuck, and
-# the cabin tapers in two steps. ``_CAR_CUBOID`` is the world of format version 1 (a body box under
-# a cabin box), kept to reproduce the tables made with it.
+# in (below 0.3 h the sides reach 0.37 w from the centre line, the ends 0.42 l), and the greenhouse
+# narrows to the roof (0.33 w above 0.8 h). ``_CAR_ROUNDED`` builds that outline from stacked
+# boxes: three body slabs, the wider the shorter, give the rounded corners, a narrower sill the
+# tuck, and the cabin tapers in two steps. ``_CAR_CUBOID`` is the world of format version 1 (a
+# body box under a cabin box), kept to reproduce the tables made with it.
 _CAR_CUBOID = np.array([[0.0, 0.0, 0.15, 0.60, 1.00, 1.00],      # body, above the ground clearance
                         [-0.06, 0.0, 0.60, 1.00, 0.52, 0.90]])   # cabin
 _CAR_ROUNDED = np.array([[0.0, 0.0, 0.15, 0.32, 0.84, 0.86],     # sill and bumpers' lower curve
