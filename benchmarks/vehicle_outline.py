@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,17 +34,17 @@ V_BANDS = np.linspace(0.0, 0.5, 6)
 T_BANDS = np.array([0.05, 0.30, 0.50, 0.65, 0.80, 1.00])
 
 
+@dataclass
 class OutlineStats:
     """Per-car percentiles, one list per band (see the module doc), and the returns per car by
-    range (10 m bins). A plain class: the benchmark scripts are loaded by path in the tests."""
+    range (10 m bins)."""
 
-    def __init__(self) -> None:
-        self.end: list[list[float]] = [[] for _ in range(5)]
-        self.front: list[list[float]] = [[] for _ in range(5)]
-        self.rear: list[list[float]] = [[] for _ in range(5)]
-        self.side: list[list[float]] = [[] for _ in range(5)]
-        self.points_by_range: dict[int, list[int]] = {}
-        self.cars = 0
+    end: list[list[float]] = field(default_factory=lambda: [[] for _ in range(5)])
+    front: list[list[float]] = field(default_factory=lambda: [[] for _ in range(5)])
+    rear: list[list[float]] = field(default_factory=lambda: [[] for _ in range(5)])
+    side: list[list[float]] = field(default_factory=lambda: [[] for _ in range(5)])
+    points_by_range: dict[int, list[int]] = field(default_factory=dict)
+    cars: int = 0
 
     def medians(self, name: str) -> np.ndarray:
         """``(5,)`` medians of one profile over the cars (NaN for a band no car reaches)."""
