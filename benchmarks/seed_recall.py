@@ -284,19 +284,19 @@ def filter_gt_shares(cfg: Any, source: Any, logs: list[str], gt: dict[str, list[
         cache = ScoreCache(tmp)
         for log in logs:
             frames = [i for i, g in enumerate(gt[log]) if g is not None]
-            boxes = []
+            boxes, flags_of = [], []
             for i in frames:
                 g = gt[log][i]
                 if g.track_id is None:
                     raise SystemExit(f"--filter-gt: log {log} frame {i}: ground truth without "
                                      "track_id (needed to tell the kept boxes)")
-                boxes.append(g[counted(g)])
+                mask = counted(g)
+                boxes.append(g[mask])
+                flags_of.append(None if motion[log][i] is None else motion[log][i][mask])
             for cut in cuts:
                 out = persistence_filter(source, log, np.asarray(frames), boxes, params,
                                          threshold=cut, score_cache=cache)
-                for i, b, k in zip(frames, boxes, out, strict=True):
-                    flags = motion[log][i]
-                    flags = None if flags is None else flags[counted(gt[log][i])]
+                for b, flags, k in zip(boxes, flags_of, out, strict=True):
                     was_kept = np.isin(b.track_id, k.track_id)
                     for subset in SUBSETS:
                         mask = subset_mask(flags, subset, len(b))
