@@ -426,3 +426,29 @@ data:
     assert dm.grid.shape == (105, 256, 256) and dm.train_grid.shape == (105, 128, 128)
     assert dm.ray_drop.beam_ratios == (1, 2) and dm.frame_stride == 2
     assert dm.source_spec.options == {"num_logs": 2}
+
+
+def test_target_sizes_are_the_trained_boxes_longer_side_first(source, labels, tmp_path):
+    dm = make_dm(source, labels)
+    dm.setup("fit")
+    sizes = dm.datasets["train"].target_sizes()
+    # Two logs x 6 frames with boxes (frame 2 has none), each a 4.0 x 1.8 and a 4.2 x 1.9 box;
+    # the ignored one left out.
+    with_boxes = 2 * (NUM_FRAMES - 1)
+    assert sizes.shape == (with_boxes * 2, 2)
+    assert sorted(map(tuple, np.round(sizes, 3))) == sorted([(4.0, 1.8), (4.2, 1.9)] * with_boxes)
+    # Round-0 training on the near range: the box at x = 60 m is not trained on.
+    dm.set_training_labels(labels, Region(0.0, 40.0, -40.0, 40.0))
+    dm.setup("fit")
+    near = dm.datasets["train"].target_sizes()
+    assert np.allclose(near, [[4.0, 1.8]] * with_boxes)
+    # A box stored with l < w (another yaw convention) counts by its longer side.
+    swapped = LabelStore(tmp_path / "swapped")
+    for log in ("log_a", "log_b"):
+        swapped.write(log, [Boxes.from_bev([[10.0, 2.0, 1.7, 4.4, 1.6]])] * NUM_FRAMES)
+    dm.set_training_labels(tmp_path / "swapped")
+    dm.setup("fit")
+    assert np.allclose(dm.datasets["train"].target_sizes(), [[4.4, 1.7]] * (2 * NUM_FRAMES))
+    # No labels at all: nothing (the module then keeps its zero bias).
+    empty = SweepDataset(source, [("log_a", 0)], SMALL_GRID)
+    assert empty.target_sizes().shape == (0, 2)

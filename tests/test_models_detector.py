@@ -312,3 +312,74 @@ def test_network_class_path_is_a_registered_name_or_a_module_class_never_silentl
         _build_network({"class_path": "torch.nn.ReLU"}, channels=6)
     with pytest.raises(ConfigError, match=r"unknown parameter.*'stem_chanels'.*stem_channels"):
         _build_network({**small, "stem_chanels": 4}, channels=6)
+
+
+class _SizedSamples(list):
+    """A list of samples whose training boxes' sizes the module can ask for (as SweepDataset)."""
+
+    def target_sizes(self) -> np.ndarray:
+        lw = np.concatenate([f[:, 2:4] for f in FRAMES]).astype(np.float64)
+        return np.sort(lw, axis=1)[:, ::-1]
+
+
+def test_size_prior_is_the_median_training_box_and_set_only_on_fresh_weights(tmp_path) -> None:
+    torch.manual_seed(0)
+    samples = _SizedSamples(make_samples())
+    model = DetectorModule(network=TINY, grid=GRID)
+    head = model.network.head
+    assert not head.has_size_prior and float(head.reg[-1].bias.detach()[2:4].abs().max()) == 0.0
+    trainer(tmp_path, max_steps=1).fit(model, DataLoader(samples, batch_size=2,
+                                                         collate_fn=collate))
+    # The five boxes' lengths 3.6 3.5 3.7 3.4 3.6 and widths 1.8 1.7 1.9 1.7 1.8: medians 3.6, 1.8.
+    assert torch.allclose(head.size_prior, torch.tensor([np.log(3.6), np.log(1.8)]).float())
+    # One AdamW step (lr 0.004) away from the prior.
+    assert torch.allclose(head.reg[-1].bias[2:4], head.size_prior, atol=0.005)
+    # The untrained network's boxes are those of the prior: 3.6 m x 1.8 m everywhere (weights
+    # of std 0.01 move them by little).
+    fresh = DetectorModule(network=TINY, grid=GRID)
+    fresh.network.head.set_size_prior(3.6, 1.8)
+    fresh.eval()
+    with torch.no_grad():
+        _, reg = fresh(fresh.prepare_batch(collate(make_samples())).bev)
+    sizes = reg[:, 2:4].exp()
+    assert torch.allclose(sizes[:, 0], torch.tensor(3.6), rtol=0.1)
+    assert torch.allclose(sizes[:, 1], torch.tensor(1.8), rtol=0.1)
+
+    # Fine-tuning (the state dict loaded into a new module) keeps the trained biases.
+    with torch.no_grad():
+        head.reg[-1].bias[2] = 2.0
+    tuned = DetectorModule(network=TINY, grid=GRID)
+    tuned.load_state_dict(model.state_dict())
+    trainer(tmp_path, max_steps=1).fit(tuned, DataLoader(samples, batch_size=2,
+                                                         collate_fn=collate))
+    assert abs(float(tuned.network.head.reg[-1].bias.detach()[2]) - 2.0) < 0.005
+
+    # size_prior none: the zero bias (1 m) stays.
+    plain = DetectorModule(network=TINY, grid=GRID, size_prior="none")
+    trainer(tmp_path, max_steps=1).fit(plain, DataLoader(samples, batch_size=2,
+                                                         collate_fn=collate))
+    assert not plain.network.head.has_size_prior
+    assert float(plain.network.head.reg[-1].bias.detach()[2:4].abs().max()) < 0.005
+    with pytest.raises(ConfigError, match="size_prior"):
+        DetectorModule(network=TINY, grid=GRID, size_prior="median")
+    with pytest.raises(ValueError, match="positive"):
+        head.set_size_prior(0.0, 1.8)
+
+
+def test_checkpoint_from_before_the_size_prior_loads_as_a_1_m_prior(tmp_path) -> None:
+    model = DetectorModule(network=TINY, grid=GRID)
+    t = trainer(tmp_path, max_steps=1)
+    t.fit(model, loader(make_samples()))
+    path = tmp_path / "old.ckpt"
+    t.save_checkpoint(path)
+    raw = torch.load(path, weights_only=True)
+    del raw["state_dict"]["network.head.size_prior"]  # as written before 2026-12-24
+    torch.save(raw, path)
+    loaded = load_detector(str(path))
+    assert torch.equal(loaded.network.head.size_prior, torch.zeros(2))
+    assert loaded.network.head.has_size_prior  # so a fine-tune does not overwrite its biases
+    assert torch.equal(loaded.network.head.reg[-1].bias, model.network.head.reg[-1].bias)
+    state = {k: v for k, v in model.state_dict().items() if "size_prior" not in k}
+    other = DetectorModule(network=TINY, grid=GRID)
+    other.load_state_dict(state)
+    assert other.network.head.has_size_prior

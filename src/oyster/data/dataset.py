@@ -182,6 +182,22 @@ class SweepDataset(Dataset):
             return None
         return boxes
 
+    def target_sizes(self) -> np.ndarray:
+        """``(K, 2) float64``: length and width (metres, length the longer side) of every target
+        box the samples train on (in the grid's region, ``ignore`` boxes left out), read from
+        the label store without loading a sweep. Empty without labels."""
+        sizes = [np.zeros((0, 2))]
+        for log_id, index in self.samples:
+            boxes = self._targets(log_id, index)
+            if boxes is None or len(boxes) == 0:
+                continue
+            boxes = boxes.crop(self.grid.region)
+            if "ignore" in boxes:
+                boxes = boxes[~boxes.ignore]
+            lw = boxes.bev[:, 2:4].astype(np.float64)
+            sizes.append(np.sort(lw, axis=1)[:, ::-1])
+        return np.concatenate(sizes)
+
     # -- one sample ------------------------------------------------------------------------------
     def __getitem__(self, key: int | tuple[int, int]) -> Sample | PointsSample:
         epoch, idx = (0, key) if isinstance(key, (int, np.integer)) else key

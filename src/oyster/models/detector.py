@@ -28,10 +28,12 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import lightning as L
+import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_info
 
 from oyster.data.batch import PointsBatch, SweepBatch
 from oyster.data.voxelize import VoxelGrid
@@ -40,6 +42,7 @@ from oyster.models.build import _build_network, _plain, coerce_grid, grid_to_dic
 from oyster.models.checkpoint import _checkpoint_path, check_architecture
 from oyster.models.decode import decode_detections, regression_to_boxes
 from oyster.models.grid import OutputGrid
+from oyster.models.head import DetectionHead, fill_size_prior
 from oyster.models.losses import focal_loss, rgiou_loss
 from oyster.models.network import Detector
 from oyster.models.occupancy_conv import SparseOccupancy
@@ -85,6 +88,11 @@ class DetectorModule(L.LightningModule):
             float32 summation order). None (the default): on CPU, where it makes a training step
             2x faster, when the network accepts it (``accepts_sparse_occupancy``; the built-in one
             does); dense on CUDA, where cuDNN's dense convolution is fast and deterministic.
+        size_prior: the box size an untrained network predicts. ``labels`` (the default): the
+            median length and width (longer side as length) of the training targets, set when a
+            fit starts on weights that have no prior yet (fresh ones: not a resumed or fine-tuned
+            network); ``none``: 1 m × 1 m, the zero bias (the behaviour before 2026-12-24). See
+            :mod:`oyster.models.head` and ``docs/detector.md``.
 
     Mixed precision is the trainer's: ``trainer.precision: bf16-mixed`` runs the network under
     bf16 autocast; the losses and the box decoding are computed in float32 whatever the network's
@@ -111,6 +119,7 @@ class DetectorModule(L.LightningModule):
         metrics: dict[str, Any] | None = None,
         channels_last: bool = False,
         sparse_input: bool | None = None,
+        size_prior: Literal["labels", "none"] = "labels",
     ) -> None:
         super().__init__()
         self.grid = coerce_grid(grid)
@@ -130,6 +139,9 @@ class DetectorModule(L.LightningModule):
         if not 0.0 <= ignore_iou <= pos_iou <= 1.0:
             raise ConfigError(f"model: need 0 <= ignore_iou <= pos_iou <= 1, got {ignore_iou}, "
                               f"{pos_iou}")
+        if size_prior not in ("labels", "none"):
+            raise ConfigError(f"model.size_prior must be 'labels' or 'none', got {size_prior!r}")
+        self.size_prior = size_prior
         self.lr = float(lr)
         self.weight_decay = float(weight_decay)
         self.lr_decay_epochs = sorted(int(e) for e in lr_decay_epochs) if lr_decay_epochs else None
@@ -167,6 +179,7 @@ class DetectorModule(L.LightningModule):
                 "metrics": _plain(self.metrics_kwargs),
                 "channels_last": self.channels_last,
                 "sparse_input": self.sparse_input,
+                "size_prior": self.size_prior,
             }
         )
 
@@ -289,6 +302,31 @@ class DetectorModule(L.LightningModule):
                 "SyncBatchNorm runs on GPUs only: pass --trainer.sync_batchnorm false for CPU "
                 "DDP (the GPU configs configs/pandaset.yaml and configs/av2.yaml set it true)")
 
+    def on_train_start(self) -> None:
+        # After the checkpoint restore and the loaders' set-up: a resumed or fine-tuned network
+        # brings its own prior in the state dict and is left alone.
+        if self.size_prior == "labels":
+            self._set_size_prior_from_labels()
+
+    def _set_size_prior_from_labels(self) -> None:
+        heads = [m for m in self.network.modules() if isinstance(m, DetectionHead)]
+        if not heads or all(h.has_size_prior for h in heads):
+            return
+        dataset = getattr(self.trainer.train_dataloader, "dataset", None)
+        sizes = dataset.target_sizes() if hasattr(dataset, "target_sizes") else None
+        if sizes is None:
+            return
+        sizes = sizes[np.isfinite(sizes).all(axis=1) & (sizes > 0).all(axis=1)]
+        if len(sizes) == 0:
+            return  # nothing to learn a size from: the zero bias stays
+        # The median of log sizes, i.e. of the sizes: robust to fragments and merged clusters.
+        length, width = (float(v) for v in np.median(sizes, axis=0))
+        for head in heads:
+            if not head.has_size_prior:
+                head.set_size_prior(length, width)
+        rank_zero_info(f"oyster: size prior {length:.2f} m x {width:.2f} m (median of "
+                       f"{len(sizes)} training boxes)")
+
     def training_step(self, batch: SweepBatch | PointsBatch, batch_idx: int) -> torch.Tensor:
         batch = self.prepare_batch(batch)
         cls, reg = self(batch.bev)
@@ -383,6 +421,11 @@ class DetectorModule(L.LightningModule):
         checkpoint["oyster_target_generator"] = self.generator.get_state()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint.get("state_dict")
+        if isinstance(state, dict):  # checkpoints from before the size prior
+            for name, module in self.network.named_modules():
+                if isinstance(module, DetectionHead):
+                    fill_size_prior(state, f"network.{name}." if name else "network.")
         check_architecture(self, checkpoint, _checkpoint_path(self))
         state = checkpoint.get("oyster_target_generator")
         if isinstance(state, torch.Tensor):
