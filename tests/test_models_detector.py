@@ -358,8 +358,13 @@ def test_size_prior_is_the_median_training_box_and_set_only_on_fresh_weights(tmp
     plain = DetectorModule(network=TINY, grid=GRID, size_prior="none")
     trainer(tmp_path, max_steps=1).fit(plain, DataLoader(samples, batch_size=2,
                                                          collate_fn=collate))
-    assert not plain.network.head.has_size_prior
+    # Recorded as its prior, so that a later fit with size_prior labels leaves it alone too.
+    assert torch.equal(plain.network.head.size_prior, torch.zeros(2))
     assert float(plain.network.head.reg[-1].bias.detach()[2:4].abs().max()) < 0.005
+    # A dataset that cannot give sizes (a plain list): the same.
+    unsized = DetectorModule(network=TINY, grid=GRID)
+    trainer(tmp_path, max_steps=1).fit(unsized, loader(make_samples()))
+    assert torch.equal(unsized.network.head.size_prior, torch.zeros(2))
     with pytest.raises(ConfigError, match="size_prior"):
         DetectorModule(network=TINY, grid=GRID, size_prior="median")
     with pytest.raises(ValueError, match="positive"):

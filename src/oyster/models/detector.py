@@ -305,27 +305,32 @@ class DetectorModule(L.LightningModule):
     def on_train_start(self) -> None:
         # After the checkpoint restore and the loaders' set-up: a resumed or fine-tuned network
         # brings its own prior in the state dict and is left alone.
-        if self.size_prior == "labels":
-            self._set_size_prior_from_labels()
+        heads = [m for m in self.network.modules()
+                 if isinstance(m, DetectionHead) and not m.has_size_prior]
+        if not heads:
+            return
+        size = self._median_training_size() if self.size_prior == "labels" else None
+        for head in heads:
+            if size is not None:
+                head.set_size_prior(*size)
+            else:  # training starts from the biases as they are: they are its prior
+                head.record_size_prior()
 
-    def _set_size_prior_from_labels(self) -> None:
-        heads = [m for m in self.network.modules() if isinstance(m, DetectionHead)]
-        if not heads or all(h.has_size_prior for h in heads):
-            return
+    def _median_training_size(self) -> tuple[float, float] | None:
+        """Median length and width (metres) of the training dataset's target boxes, or None
+        when the dataset cannot say (no ``target_sizes``) or has no boxes."""
         dataset = getattr(self.trainer.train_dataloader, "dataset", None)
-        sizes = dataset.target_sizes() if hasattr(dataset, "target_sizes") else None
-        if sizes is None:
-            return
+        if not hasattr(dataset, "target_sizes"):
+            return None
+        sizes = dataset.target_sizes()
         sizes = sizes[np.isfinite(sizes).all(axis=1) & (sizes > 0).all(axis=1)]
         if len(sizes) == 0:
-            return  # nothing to learn a size from: the zero bias stays
-        # The median of log sizes, i.e. of the sizes: robust to fragments and merged clusters.
+            return None
+        # Medians: robust to the fragments and merged clusters among pseudo-labels.
         length, width = (float(v) for v in np.median(sizes, axis=0))
-        for head in heads:
-            if not head.has_size_prior:
-                head.set_size_prior(length, width)
         rank_zero_info(f"oyster: size prior {length:.2f} m x {width:.2f} m (median of "
                        f"{len(sizes)} training boxes)")
+        return length, width
 
     def training_step(self, batch: SweepBatch | PointsBatch, batch_idx: int) -> torch.Tensor:
         batch = self.prepare_batch(batch)

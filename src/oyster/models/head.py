@@ -98,6 +98,13 @@ class DetectionHead(nn.Module):
         bias[SIZE_CHANNELS] = logs.to(bias)
         self.size_prior.copy_(logs)
 
+    @torch.no_grad()
+    def record_size_prior(self) -> None:
+        """Record the size the biases encode now as the prior: training is about to start from
+        them (no prior could be computed, or ``size_prior: none``), so a later fit must not
+        overwrite them."""
+        self.size_prior.copy_(self.reg[-1].bias[SIZE_CHANNELS].detach().to(self.size_prior))
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # type: ignore[no-untyped-def]
         fill_size_prior(state_dict, prefix)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
