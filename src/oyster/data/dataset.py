@@ -194,8 +194,7 @@ class SweepDataset(Dataset):
             boxes = boxes.crop(self.grid.region)
             if "ignore" in boxes:
                 boxes = boxes[~boxes.ignore]
-            lw = boxes.bev[:, 2:4].astype(np.float64)
-            sizes.append(np.sort(lw, axis=1)[:, ::-1])
+            sizes.append(boxes.canonical().bev[:, 2:4].astype(np.float64))
         return np.concatenate(sizes)
 
     # -- one sample ------------------------------------------------------------------------------
