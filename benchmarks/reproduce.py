@@ -32,6 +32,7 @@ Not a test: run by hand.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -114,6 +115,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         "--only`); default: every row of each suite")
     p.add_argument("--seeds", nargs="+", type=int, default=None,
                    help="run seeds: each suite once per seed, cells mean ± std over them")
+    p.add_argument("--force_new_round", action="store_true",
+                   help="accept a changed config of existing runs (e.g. more --selftrain.rounds): "
+                        "it applies from each run's first incomplete round, as `oyster selftrain "
+                        "--force_new_round true`")
     p.add_argument("--seed_labels_from", nargs="+", default=[],
                    help="earlier --out folders (either suite) whose runs may give these runs "
                         "their seed labels (same data, labeler, parameters; e.g. another schedule)")
@@ -137,8 +142,9 @@ def experiment_config(args: argparse.Namespace) -> dict[str, Any]:
 def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     """Run (or resume) each suite; returns ``{suite: {"rows": [...], "wall_s": float}}``.
 
-    Wall time accumulates over invocations in ``out/<suite>/wall_time.json`` (a resumed run adds
-    its share), so the report states the total compute of the numbers it shows.
+    Wall time accumulates over invocations in ``out/<suite>/wall_time.jsonl`` (a resumed run adds
+    its share, :func:`record_wall_time`), so the report states the total compute of the numbers
+    it shows.
     """
     from oyster.selftrain.experiments import run_suite
 
@@ -153,16 +159,33 @@ def run_suites(args: argparse.Namespace, cfg: Mapping[str, Any]) -> dict[str, di
                 continue  # no row of this suite asked for
         rows = run_suite(suite, cfg, out / suite, only=only, overrides=args.overrides,
                          seeds=getattr(args, "seeds", None),
+                         force_new_round=getattr(args, "force_new_round", False),
                          # any suite's runs may donate (the loop compares the seed inputs)
                          seed_labels_from=[Path(d) / name
                                            for d in getattr(args, "seed_labels_from", [])
                                            for name in ("baselines", "ablation")])
-        elapsed = time.perf_counter() - t0
-        timing = out / suite / "wall_time.json"
-        total = elapsed + (json.loads(timing.read_text())["wall_s"] if timing.is_file() else 0.0)
-        timing.write_text(json.dumps({"wall_s": total, "last_invocation_s": elapsed}))
-        results[suite] = {"rows": rows, "wall_s": total}
+        results[suite] = {"rows": rows,
+                          "wall_s": record_wall_time(out / suite, time.perf_counter() - t0)}
     return results
+
+
+def record_wall_time(folder: Path, elapsed_s: float) -> float:
+    """Add one invocation's seconds to ``folder/wall_time.jsonl``; returns the folder's total.
+
+    One appended line per invocation (a single small ``O_APPEND`` write), so invocations that
+    share an ``--out`` and finish together both count, where a read-modify-write of one total
+    lost one of them. A ``wall_time.json`` total of an older layout is counted once as well.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    line = json.dumps({"wall_s": elapsed_s, "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    with open(folder / "wall_time.jsonl", "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+    legacy = folder / "wall_time.json"
+    total = json.loads(legacy.read_text())["wall_s"] if legacy.is_file() else 0.0
+    for text in (folder / "wall_time.jsonl").read_text(encoding="utf-8").splitlines():
+        if text.strip():
+            total += json.loads(text)["wall_s"]
+    return total
 
 
 def _suite_has(suite: str, wanted: str) -> bool:
@@ -356,11 +379,21 @@ def schedule(args: argparse.Namespace) -> str:
     return text
 
 
+def docs_link(doc: Path, target: str) -> str:
+    """A markdown link from the page ``doc`` to ``docs/<target>`` (``page.md#anchor``), relative
+    to wherever the page is written: ``docs/results.md`` links ``metrics.md``, a page in
+    ``runs/x/`` links ``../../docs/metrics.md``."""
+    page, _, anchor = target.partition("#")
+    rel = Path(os.path.relpath(ROOT / "docs" / page, Path(doc).resolve().parent)).as_posix()
+    return f"[{page}]({rel}{'#' + anchor if anchor else ''})"
+
+
 def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, Any]],
                  argv: Sequence[str]) -> Path:
     from oyster.selftrain.state import atomic_write_text
 
     doc = Path(args.doc) if args.doc else Path(args.out) / "results.md"
+    link = functools.partial(docs_link, doc)
     assets = doc.parent / "results"
     assets.mkdir(parents=True, exist_ok=True)
     out = Path(args.out)
@@ -384,7 +417,7 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
         f"    {command}",
         "",
         f"Data: {data}. Metrics in percent on the validation split, all classes, BEV, top 100 "
-        "detections per frame ([metrics.md](metrics.md)); seed-label rows score the raw labels.",
+        f"detections per frame ({link('metrics.md')}); seed-label rows score the raw labels.",
         "",
         f"Schedule: {schedule(args)}.",
         "",
@@ -412,7 +445,7 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
                   "`<out>/<suite>/seed_<s>/comparison.md`.", ""]
     elif not args.quick:
         lines += ["What these numbers show and where they differ from the paper (one seed): "
-                  "[selftrain.md](selftrain.md#measured-on-the-synthetic-default-cpu).", ""]
+                  + link("selftrain.md#measured-on-the-synthetic-default-cpu") + ".", ""]
     if args.quick:
         lines += [
             "> **Reading a `--quick` page.** Each detector sees 36 frames for 2 epochs: it learns "
@@ -431,7 +464,7 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
         lines += ["## Table 3: ablation M1-M6 (0-80 m)", "",
                   "ITR = initial training range (m), RD = ray dropping, SRef = tracking + short "
                   "tracklet filtering, ST2 = two more self-training rounds, LRef = long tracklet "
-                  "refinement ([selftrain.md](selftrain.md)).", "",
+                  f"refinement ({link('selftrain.md')}).", "",
                   side_by_side(results["ablation"]["rows"], PAPER_TABLE3, None, flags=True), ""]
     from oyster.selftrain.aggregate import claims_markdown
 
@@ -439,7 +472,7 @@ def write_report(args: argparse.Namespace, results: Mapping[str, Mapping[str, An
               "AP at IoU 0.5, all ranges. An ablation step holds when M(k+1) - M(k) ≥ -sqrt(s(k)² "
               "+ s(k+1)²) (non-negative within one combined std); an order holds by the means, "
               "marked Δ < 1 std when the difference is within the combined std; OYSTER ≥ 2 × "
-              "DBSCAN + init-train by the means ([selftrain.md](selftrain.md#several-seeds)). "
+              f"DBSCAN + init-train by the means ({link('selftrain.md#several-seeds')}). "
               + ("" if seeds else "One seed: no std, every tolerance is 0."), "",
               claims_markdown(claims(results)), ""]
     for key in SECONDARY_CLAIM_KEYS:

@@ -443,3 +443,37 @@ def test_run_suite_offers_the_runs_of_earlier_folders_as_seed_label_donors(tmp_p
               seed_labels_from=[tmp_path / "a", tmp_path / "nowhere"])
     # every run directory of the earlier folder (either layout), before this call's own runs
     assert fake_loop.donors == [("seed_0/dbscan_st", ["seed_0/dbscan_st", "seed_1/dbscan_st"])]
+
+
+def test_reproduce_page_links_resolve_wherever_the_page_is_written(tmp_path):
+    import re
+
+    rep = load_benchmark("reproduce")
+    for doc in (REPO / "docs" / "results.md", tmp_path / "a" / "b" / "results.md"):
+        link = rep.docs_link(doc, "selftrain.md#several-seeds")
+        target = re.fullmatch(r"\[selftrain\.md\]\((.+)#several-seeds\)", link).group(1)
+        assert (doc.parent / target).resolve() == REPO / "docs" / "selftrain.md"
+    assert rep.docs_link(REPO / "docs" / "results.md", "metrics.md") == "[metrics.md](metrics.md)"
+
+
+def test_reproduce_wall_time_adds_every_invocation_and_an_older_total(tmp_path):
+    rep = load_benchmark("reproduce")
+    assert rep.record_wall_time(tmp_path / "s", 10.0) == 10.0
+    assert rep.record_wall_time(tmp_path / "s", 2.5) == 12.5
+    (tmp_path / "t").mkdir()
+    (tmp_path / "t" / "wall_time.json").write_text(json.dumps({"wall_s": 100.0}))
+    assert rep.record_wall_time(tmp_path / "t", 1.0) == 101.0
+
+
+def test_reproduce_passes_force_new_round_to_the_suites(tmp_path, monkeypatch):
+    from oyster.selftrain import experiments
+
+    rep = load_benchmark("reproduce")
+    seen = []
+    monkeypatch.setattr(experiments, "run_suite",
+                        lambda *a, **kw: seen.append(kw["force_new_round"]) or [])
+    for argv in ([], ["--force_new_round"]):
+        args = rep.parse_args(["--config", SMOKE, "--out", str(tmp_path), "--suites", "ablation",
+                               *argv])
+        rep.run_suites(args, {})
+    assert seen == [False, True]
