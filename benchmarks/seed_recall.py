@@ -94,37 +94,64 @@ class FirstFrames:
         return getattr(self.source, name)
 
 
+def central_speeds(times_s: np.ndarray, track: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Per observation, the speed (m/s) of its track between the track's neighbouring
+    observations in time (central difference; one-sided at the ends).
+
+    Args:
+        times_s: ``(N,) float64`` observation times, seconds.
+        track: ``(N,)`` track ids.
+        xy: ``(N, 2) float64`` world-frame centres, metres.
+    Returns:
+        ``(N,) float64`` in the input order; NaN for a track observed once.
+    """
+    order = np.lexsort((times_s, track))
+    t, k, p = times_s[order], np.asarray(track)[order], np.asarray(xy, np.float64)[order]
+    idx = np.arange(len(order))
+    new_track = np.r_[True, k[1:] != k[:-1]] if len(order) else np.zeros(0, bool)
+    ends_track = np.r_[k[1:] != k[:-1], True] if len(order) else np.zeros(0, bool)
+    lo = np.where(new_track, idx, idx - 1)
+    hi = np.where(ends_track, idx, idx + 1)
+    speed = np.full(len(order), np.nan)
+    seen_twice = lo != hi
+    dt = np.maximum(t[hi] - t[lo], 1e-9)
+    speed[seen_twice] = (np.linalg.norm(p[hi] - p[lo], axis=1) / dt)[seen_twice]
+    out = np.empty(len(order))
+    out[order] = speed
+    return out
+
+
 def moving_flags(source: Any, log_id: str, gt: list[Boxes | None],
                  speed: float) -> list[np.ndarray | None]:
     """Per frame, ``(M,)`` int8 per ground-truth box: 1 moving, 0 static, -1 unknown.
 
-    Speeds from the world-frame centres of the track (``track_id``) in its neighbouring annotated
-    frames, with the source's poses and timestamps; None for frames without ground truth or
-    track ids.
+    Speeds (:func:`central_speeds`) from the world-frame centres of the track (``track_id``) in
+    its neighbouring annotated frames, with the source's poses and timestamps; None for frames
+    without ground truth or track ids.
     """
-    poses = [source.frame(log_id, i).pose for i in range(len(gt))]
     times = np.asarray(source.timestamps(log_id), dtype=np.float64)[: len(gt)] * 1e-9
-    tracks: dict[int, list[tuple[int, np.ndarray]]] = {}
+    frames, tracks, centres = [], [], []
     for i, g in enumerate(gt):
         if g is None or g.track_id is None or not len(g):
             continue
-        xy1 = np.column_stack([g.x, g.y, np.zeros(len(g)), np.ones(len(g))]) @ poses[i].T
-        for tid, w in zip(g.track_id.tolist(), xy1[:, :2], strict=True):
-            tracks.setdefault(int(tid), []).append((i, w))
-    state: dict[tuple[int, int], int] = {}
-    for tid, obs in tracks.items():
-        if len(obs) < 2:
-            continue
-        for j, (i, _) in enumerate(obs):
-            a, b = obs[max(j - 1, 0)], obs[min(j + 1, len(obs) - 1)]
-            v = np.linalg.norm(b[1] - a[1]) / max(times[b[0]] - times[a[0]], 1e-9)
-            state[(i, tid)] = int(v > speed)
+        pose = source.frame(log_id, i).pose
+        xy1 = np.column_stack([g.x, g.y, np.zeros(len(g)), np.ones(len(g))]) @ pose.T
+        frames.append(np.full(len(g), i))
+        tracks.append(np.asarray(g.track_id, np.int64))
+        centres.append(xy1[:, :2])
+    flags = np.zeros(0, np.int8)
+    if frames:
+        frame = np.concatenate(frames)
+        v = central_speeds(times[frame], np.concatenate(tracks), np.concatenate(centres))
+        flags = np.where(np.isnan(v), -1, v > speed).astype(np.int8)
     out: list[np.ndarray | None] = []
-    for i, g in enumerate(gt):
+    at = 0
+    for g in gt:
         if g is None or g.track_id is None:
             out.append(None)
             continue
-        out.append(np.array([state.get((i, int(t)), -1) for t in g.track_id], np.int8))
+        out.append(flags[at:at + len(g)])
+        at += len(g)
     return out
 
 
