@@ -66,9 +66,10 @@ class SelfTrainSettings:
             refinement no longer depends on it: it puts a track's boxes in one shared set of axes
             first (``oyster.refine.track_sides``). Off by default.
         init: ``finetune`` (round k starts from round k-1's weights, new optimiser; the
-            default) or ``scratch`` (fresh weights every round). Over 3 seeds fine-tuning makes
-            rounds 1-2 lose accuracy and fresh weights do not, but fine-tuning ends higher after
-            the long refinement (M6; ``docs/selftrain.md``).
+            default) or ``scratch`` (fresh weights every round, each with its own labels' size
+            prior). Before the detector's size prior fresh weights removed the round 1-2 loss
+            and ended lower after the long refinement; with it both lose in rounds 1-2
+            (``docs/selftrain.md``).
         persistence_filter: drop pseudo-labels of rounds >= 1 whose points are persistent
             (PP-score filter of MODEST); needs the ``pp_score`` labeler's persistence scores.
         persistence_threshold: boxes whose points' PP scores have their 20th percentile (the
