@@ -35,31 +35,30 @@ ROOT = Path(__file__).resolve().parents[1]
 def av2_moving(log_dir: Path, region: Any, speed: float) -> dict[str, tuple[int, float]]:
     """``{class or "all": (counted boxes, moving share)}`` over every annotated sweep of an AV2 log
     folder (``annotations.feather``, ``city_SE3_egovehicle.feather``)."""
-    import pyarrow.feather as feather
-    from scipy.spatial.transform import Rotation
     from seed_recall import central_speeds
 
-    from oyster.data.sources.av2 import CLASS_MAP
+    from oyster.data.sources.av2 import _POSE_COLS, CLASS_MAP, _columns, _read_feather, _se3_rows
 
-    ann = feather.read_table(log_dir / "annotations.feather").to_pydict()
-    poses = feather.read_table(log_dir / "city_SE3_egovehicle.feather").to_pydict()
-    pose_at = {int(t): i for i, t in enumerate(poses["timestamp_ns"])}
+    ann_path, pose_path = log_dir / "annotations.feather", log_dir / "city_SE3_egovehicle.feather"
+    ann = _columns(_read_feather(ann_path), ann_path,
+                   ("timestamp_ns", "track_uuid", "category", "num_interior_pts",
+                    "tx_m", "ty_m", "tz_m"))
+    pose_cols = _columns(_read_feather(pose_path), pose_path, ("timestamp_ns", *_POSE_COLS))
+    # The project's AV2 pose reading (quaternion order, row checks): city_from_ego per pose row.
+    city_from_ego = _se3_rows(pose_cols, pose_path, "pose row")
+    pose_at = {int(t): i for i, t in enumerate(pose_cols["timestamp_ns"])}
     ts = np.asarray(ann["timestamp_ns"], np.int64)
     missing = sorted({int(t) for t in ts} - set(pose_at))
     if missing:
-        raise SystemExit(f"moving_share: {log_dir / 'city_SE3_egovehicle.feather'}: no pose for "
-                         f"annotated timestamp(s) {missing[:3]}")
-    rows = np.array([pose_at[int(t)] for t in ts])
-    quat = np.column_stack([np.asarray(poses[c], np.float64)[rows]
-                            for c in ("qx", "qy", "qz", "qw")])
-    trans = np.column_stack([np.asarray(poses[c], np.float64)[rows]
-                             for c in ("tx_m", "ty_m", "tz_m")])
-    ego = np.column_stack([np.asarray(ann[c], np.float64) for c in ("tx_m", "ty_m", "tz_m")])
-    world = Rotation.from_quat(quat).apply(ego) + trans
-    _, track = np.unique(np.asarray(ann["track_uuid"]), return_inverse=True)
+        raise SystemExit(f"moving_share: {pose_path}: no pose for annotated timestamp(s) "
+                         f"{missing[:3]}")
+    rows = np.array([pose_at[int(t)] for t in ts], np.int64)
+    ego = np.column_stack([ann[c].astype(np.float64) for c in ("tx_m", "ty_m", "tz_m")])
+    world = np.einsum("nij,nj->ni", city_from_ego[rows, :3, :3], ego) + city_from_ego[rows, :3, 3]
+    _, track = np.unique(ann["track_uuid"].astype(str), return_inverse=True)
     v = central_speeds(ts * 1e-9, track, world[:, :2])
-    cls = np.array([CLASS_MAP.get(c, "other") for c in ann["category"]])
-    counted = ((cls != "other") & (np.asarray(ann["num_interior_pts"]) >= 1)
+    cls = np.array([CLASS_MAP.get(str(c), "other") for c in ann["category"]])
+    counted = ((cls != "other") & (ann["num_interior_pts"] >= 1)
                & region.contains(ego[:, :2]) & np.isfinite(v))
     out = {"all": counted}
     out.update({c: counted & (cls == c) for c in ("vehicle", "pedestrian", "cyclist")})
