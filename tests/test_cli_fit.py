@@ -5,6 +5,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -67,6 +68,18 @@ def test_fit_validate_predict(labels: Path, tmp_path: Path, capsys) -> None:
     assert all(b.score is not None and (b.score >= 0).all() for b in frames)
     assert store.metadata("synth-000")["round"] == 1
     assert "wrote" in capsys.readouterr().out
+
+    # With an ignore band the same boxes come out, those below the threshold flagged ignore.
+    scores = np.concatenate([b.score for b in frames])
+    cut = float(np.median(scores))
+    band = tmp_path / "band"
+    assert main(["predict", *common, "--ckpt_path", str(ckpts[0]),
+                 "--prediction.output_dir", str(band), "--prediction.score_threshold", str(cut),
+                 "--prediction.ignore_from", "0.0"]) == 0
+    for plain, flagged in zip(frames, LabelStore(band).read("synth-000"), strict=True):
+        np.testing.assert_array_equal(flagged.bev, plain.bev)
+        np.testing.assert_array_equal(flagged.ignore, plain.score < cut)
+    assert 0 < sum(int(b.ignore.sum()) for b in LabelStore(band).read("synth-000")) < len(scores)
 
 
 def test_fit_without_labels_is_a_clear_error(tmp_path: Path, capsys) -> None:

@@ -199,6 +199,20 @@ def test_prediction_writer_writes_a_label_store(tmp_path) -> None:
     assert [len(b) for b in LabelStore(tmp_path / "thr").read("log-a")] == [0, 0]
 
 
+def test_prediction_writer_ignore_band_keeps_the_band_flagged_ignore() -> None:
+    boxes = Boxes.from_bev(np.tile([10.0, 0.0, 4.0, 2.0, 0.0], (5, 1)),
+                           score=np.array([0.1, 0.2, 0.39, 0.4, 0.9]))
+    plain = PredictionWriter(score_threshold=0.4).kept(boxes)
+    assert plain.score.tolist() == pytest.approx([0.4, 0.9]) and "ignore" not in plain
+    band = PredictionWriter(score_threshold=0.4, ignore_from=0.2).kept(boxes)
+    assert band.score.tolist() == pytest.approx([0.2, 0.39, 0.4, 0.9])  # 0.2 itself is in
+    assert band.ignore.tolist() == [True, True, False, False]
+    assert len(PredictionWriter(ignore_from=0.2).kept(Boxes.empty())) == 0
+    for bad in (0.5, -0.1):
+        with pytest.raises(ConfigError, match="ignore_from"):
+            PredictionWriter(score_threshold=0.4, ignore_from=bad)
+
+
 def test_optimizer_and_step_decay() -> None:
     model = DetectorModule(network=TINY, grid=GRID, lr=0.004, weight_decay=1e-4)
     opt = model.configure_optimizers()

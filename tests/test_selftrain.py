@@ -33,7 +33,8 @@ def test_wrong_types_are_errors_naming_the_key(key, value):
 
 def test_bad_values_are_errors():
     for bad in ({"rounds": -1}, {"long_refine": "sometimes"}, {"init": "warm"},
-                {"score_threshold": 1.5}, {"initial_range": 0.0}):
+                {"score_threshold": 1.5}, {"initial_range": 0.0}, {"ignore_from": 0.5},
+                {"ignore_from": -0.1}):
         with pytest.raises(ConfigError):
             coerce_settings(bad)
 
@@ -417,3 +418,47 @@ def test_refine_labels_tracks_logs_in_batches_exactly_as_one_by_one(tmp_path, mo
         alone = steps.refine_log_labels(source, store, log, options)
         assert out.read(log) == alone.boxes
         assert any(b.ignore.any() for b in alone.boxes)  # the filter did something
+
+
+def test_refine_sets_ignored_input_boxes_aside_and_returns_them_unchanged(tmp_path):
+    """Boxes flagged ``ignore`` on input (the detector's band below the label threshold) take
+    no part in tracking or refinement: the other boxes come out exactly as without them."""
+    from oyster.data.sources import build_source
+    from oyster.labelstore import LabelStore
+    from oyster.selftrain import steps
+
+    source = build_source({"name": "synthetic", "options": {"num_logs": 1, "frames_per_log": 9}})
+    log = source.log_ids()[0]
+    n = source.num_frames(log)
+    rng = np.random.default_rng(1)
+    start, vel = rng.uniform(-10, 10, (4, 2)) + [30, 0], rng.normal(0, 0.5, (4, 2))
+    labels, band = [], []
+    for t in range(n):
+        xy = start + t * vel + rng.normal(0, 0.1, (4, 2))
+        bev = np.column_stack([xy, rng.uniform(3.5, 4.5, 4), rng.uniform(1.6, 2.0, 4),
+                               rng.uniform(-0.2, 0.2, 4)])
+        if t == 4:  # a one-frame false positive for the short-tracklet filter
+            bev = np.vstack([bev, [60.0, 20.0, 4.0, 1.8, 0.0]])
+        labels.append(Boxes.from_bev(bev, score=np.full(len(bev), 0.8)))
+        # low-scoring boxes right beside the tracks: tracked, they would join or steal tracklets
+        near = bev[:4][rng.random(4) < 0.6] + [0.8, 0.5, 0.0, 0.0, 0.3]
+        band.append(Boxes.from_bev(near, score=np.full(len(near), 0.3)))
+    both = [Boxes.concatenate([a, b.with_columns(ignore=np.ones(len(b), bool))])
+            for a, b in zip(labels, band, strict=True)]
+    for name, frames in (("plain", labels), ("band", both)):
+        LabelStore(tmp_path / name).write(log, frames, timestamps_ns=source.timestamps(log),
+                                          frame_indices=list(range(n)), round=1, source="test")
+    options = steps.RefineOptions(q=3.0, percentile=100.0)
+    plain = steps.refine_log_labels(source, LabelStore(tmp_path / "plain"), log, options).boxes
+    out = steps.refine_log_labels(source, LabelStore(tmp_path / "band"), log, options).boxes
+    assert plain[4].ignore.tolist() == [False] * 4 + [True]  # the short filter did something
+    assert not np.allclose(plain[0].bev, labels[0].bev)  # and so did the long refinement
+    for p, o, b in zip(plain, out, band, strict=True):
+        assert len(o) == len(p) + len(b)
+        head, tail = o[np.arange(len(p))], o[np.arange(len(p), len(o))]
+        np.testing.assert_array_equal(head.bev, p.bev)
+        np.testing.assert_array_equal(head.ignore, p.ignore)
+        np.testing.assert_array_equal(head.track_id, p.track_id)
+        np.testing.assert_array_equal(tail.bev, b.bev)  # not resized or moved
+        assert tail.ignore.all() and (tail.track_id == -1).all()
+        assert np.allclose(tail.score, 0.3)

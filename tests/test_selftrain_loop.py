@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from oyster.cli import main
@@ -194,3 +195,40 @@ def test_seed_labels_are_copied_from_a_run_with_the_same_labeler_and_data(refere
     cfg2["data"]["init_args"]["source"]["options"]["seed"] = 1
     assert SelfTrainingLoop(cfg2, tmp_path / "d", seed_labels_from=[reference]
                             ).seed_label_donor(outputs) is None
+
+
+def test_ignore_band_keeps_the_outputs_below_the_threshold_as_ignored_labels(reference, tmp_path):
+    """``selftrain.ignore_from``: round 1's labels are round 0's outputs down to ``ignore_from``,
+    those below ``score_threshold`` flagged ignore; the targets keep them ignored. Continued
+    (``--force-new-round``) from a copy of the reference's round 0, whose predictions kept every
+    output: so the same boxes must come out, only flagged."""
+    import shutil
+
+    from oyster.labelstore import LabelStore
+
+    plain = LabelStore(reference / "round_1" / "labels").read("synth-000")
+    cut = float(np.median(np.concatenate([b.score for b in plain])))
+    run_dir = tmp_path / "band"
+    shutil.copytree(reference / "round_0", run_dir / "round_0")
+    shutil.copy2(reference / "config.yaml", run_dir / "config.yaml")
+    state = json.loads((reference / "state.json").read_text())
+    keep = ("round_0/seed", "round_0/refine", "round_0/fit", "round_0/eval")
+    state["completed"] = [c for c in state["completed"] if c in keep]
+    state["seconds"] = {k: v for k, v in state["seconds"].items() if k in keep}
+    (run_dir / "state.json").write_text(json.dumps(state))
+    assert main(_args(run_dir, 1, "--selftrain.score_threshold", str(cut),
+                      "--selftrain.ignore_from", "0.0", "--force-new-round")) == 0
+    labels = LabelStore(run_dir / "round_1" / "labels").read("synth-000")
+    for p, b in zip(plain, labels, strict=True):
+        np.testing.assert_array_equal(b.bev, p.bev)
+        np.testing.assert_array_equal(b.ignore, p.score < cut)
+    n_band = sum(int(b.ignore.sum()) for b in labels)
+    assert 0 < n_band < sum(len(b) for b in labels)
+    targets = LabelStore(run_dir / "round_1" / "targets").read("synth-000")
+    band = [b[b.ignore] for b in labels]
+    for t, b in zip(targets, band, strict=True):  # set aside, then appended unchanged
+        tail = t[np.arange(len(t) - len(b), len(t))]
+        np.testing.assert_array_equal(tail.bev, b.bev)
+        assert tail.ignore.all() and (tail.track_id == -1).all()
+    # the round-1 labels' metrics leave the ignored boxes out, as for the short filter's
+    assert json.loads((run_dir / "round_1" / "metrics.json").read_text())["labels_train"]

@@ -98,6 +98,7 @@ class SelfTrainingCallback(Callback):
         dm = trainer.datamodule
         writer = PredictionWriter(output_dir=str(out),
                                   score_threshold=self.loop.settings.score_threshold,
+                                  ignore_from=self.loop.settings.ignore_from,
                                   round=label_round, source="detector")
         writer.on_predict_start(trainer, pl_module)
         was_training = pl_module.training

@@ -11,7 +11,7 @@ Trainer re-used across ``fit`` calls is unreliable). Each round ``k`` is a fixed
 ``round_k/fit``       train on ``targets`` (round 0: the initial range; later: the full grid) with
                       ray dropping; epoch checkpoints make a killed fit resume at its last epoch
 ``round_k/predict``   detect on the training logs over the full range, keep score ≥ 0.4 →
-                      ``round_{k+1}/labels``
+                      ``round_{k+1}/labels`` (with ``ignore_from``, also the band below, ignored)
 ``round_k/eval``      detect on the validation logs → ``round_k/val_detections``; metrics of the
                       detector (val) and of ``round_k/labels`` (train) → ``round_k/metrics.json``;
                       BEV pictures → ``round_k/bev``
@@ -416,14 +416,14 @@ class SelfTrainingLoop:
                         on_epoch=lambda e: self._checkpoint(f"round_{k}/fit/epoch_{e}"))
 
     def _predict(self, k: int, step: str, split: str, final: Path, threshold: float,
-                 label_round: int) -> None:
+                 label_round: int, ignore_from: float | None = None) -> None:
         """Detect on ``split`` with round ``k``'s detector → the label store ``final``.
 
         Collective: under DDP every rank writes the files of its own logs into one staging
         folder, and rank 0 moves it into place once all have written."""
         out = self.run_dir.shared_stage(k, final)
         steps.predict_round(self.round_config(k, step), self.run_dir.checkpoint(k), out, split,
-                            threshold, label_round)
+                            threshold, label_round, ignore_from)
         if self.rank.is_zero:
             self.complete_store(out, split, label_round)
             self.run_dir.commit(out, final)
@@ -436,7 +436,7 @@ class SelfTrainingLoop:
     def predict_step(self, k: int) -> None:
         """``round_k/predict``: detect on the training logs → ``round_{k+1}/labels``."""
         self._predict(k, "predict", self.train_split, self.run_dir.labels(k + 1),
-                      self.settings.score_threshold, k + 1)
+                      self.settings.score_threshold, k + 1, self.settings.ignore_from)
 
     def eval_step(self, k: int, detector: bool = True) -> None:
         """``round_k/eval``: the detector on the validation logs, metrics of the round's labels,

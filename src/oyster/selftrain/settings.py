@@ -60,6 +60,11 @@ class SelfTrainSettings:
             ``consistency``) and returns them (:class:`oyster.protocols.Refiner`).
         score_threshold: detector outputs scoring at least this become the next round's labels
             (0.4, after NMS).
+        ignore_from: None (the default, the paper) or a score below ``score_threshold``: the
+            next round's labels also hold the outputs scoring in ``[ignore_from,
+            score_threshold)``, flagged ``ignore``. They take no part in tracking or refinement,
+            and training treats their pixels as neither positive nor negative, instead of as
+            background. Not the paper's; ``docs/selftrain.md`` has the measurement.
         canonical_boxes: before tracking, write every box with ``l >= w`` (swap the sides and
             turn the heading by 90° where ``l < w``: the same rectangle). The detector regresses
             ``(l, w, yaw)`` freely and many of its boxes come out with ``l < w``. The long-tracklet
@@ -95,6 +100,7 @@ class SelfTrainSettings:
     fill_missed: bool = False
     refiners: list[dict[str, Any]] = field(default_factory=list)
     score_threshold: float = 0.4
+    ignore_from: float | None = None
     canonical_boxes: bool = False
     init: InitMode = "finetune"
     persistence_filter: bool = False
@@ -113,6 +119,9 @@ class SelfTrainSettings:
         if not 0.0 <= self.score_threshold <= 1.0:
             raise ConfigError(f"selftrain.score_threshold must be in [0, 1], got "
                               f"{self.score_threshold}")
+        if self.ignore_from is not None and not 0.0 <= self.ignore_from <= self.score_threshold:
+            raise ConfigError(f"selftrain.ignore_from must be in [0, score_threshold = "
+                              f"{self.score_threshold:g}] or null, got {self.ignore_from}")
         if self.initial_range is not None and self.initial_range <= 0:
             raise ConfigError(f"selftrain.initial_range must be > 0 (metres) or null, got "
                               f"{self.initial_range}")

@@ -175,6 +175,9 @@ class RefinedLog:
         poses: ``(F, 4, 4) float64`` their ``world_from_ego``.
         tracks: the tracker's tracks (``oyster.tracking.track_log``), None without tracking.
         info: the input store's record of the log (:class:`~oyster.labelstore.LogInfo`).
+        held: per frame, the input's boxes that were already flagged ``ignore`` (e.g. the
+            detector's outputs below the label threshold, ``selftrain.ignore_from``): set aside
+            before tracking and appended, unchanged, after the refiners; None once appended.
     """
 
     boxes: list[Boxes]
@@ -182,6 +185,7 @@ class RefinedLog:
     poses: np.ndarray
     tracks: Any
     info: Any
+    held: list[Boxes] | None = None
 
 
 def min_frames_for_kept(q: float) -> int:
@@ -237,7 +241,7 @@ def _prepare_log(source: Any, store: Any, log_id: str, options: RefineOptions) -
     if not store.has(log_id):
         raise DataError(f"{store.root}: no labels for log {log_id!r}")
     info = store.check_source(log_id, source, complete=False)
-    boxes = store.read(log_id)
+    boxes, held = split_ignored(store.read(log_id))
     frames = info.frame_indices
     poses = log_poses(source, log_id, frames, str(store.root))
     if options.canonical:
@@ -247,7 +251,21 @@ def _prepare_log(source: Any, store: Any, log_id: str, options: RefineOptions) -
 
         boxes = persistence_filter(source, log_id, frames, boxes, options.labeler_params,
                                    options.persistence_threshold, options.score_cache)
-    return RefinedLog(list(boxes), frames, poses, None, info)
+    return RefinedLog(list(boxes), frames, poses, None, info, held)
+
+
+def split_ignored(frames_boxes: Sequence[Boxes]) -> tuple[list[Boxes], list[Boxes]]:
+    """Each frame's boxes split into (not ignored, ignored), by the ``ignore`` column.
+
+    Boxes flagged ``ignore`` on input are regions, not labels: tracking them would let them
+    extend or break the tracklets of the real labels, and the refiners would resize them."""
+    kept, held = [], []
+    for b in frames_boxes:
+        flags = (np.asarray(b["ignore"], bool) if "ignore" in b and len(b)
+                 else np.zeros(len(b), bool))
+        kept.append(b[~flags])
+        held.append(b[flags])
+    return kept, held
 
 
 def _finish_log(log_id: str, prepared: RefinedLog, tracks: Any, options: RefineOptions
@@ -274,6 +292,9 @@ def _finish_log(log_id: str, prepared: RefinedLog, tracks: Any, options: RefineO
                        f"needs to reach m̃ >= q = {options.q:g}: every box of this log is marked "
                        "ignored (label more frames, lower q or switch the short filter off)",
                        file=sys.stderr)
+    if prepared.held is not None:
+        boxes = [Boxes.concatenate([b, h]) if len(h) else b
+                 for b, h in zip(boxes, prepared.held, strict=True)]
     return RefinedLog(list(boxes), prepared.frames, prepared.poses, tracks, prepared.info)
 
 
@@ -413,10 +434,11 @@ def usable_partial(partial: Path) -> bool:
 
 
 def predict_round(cfg: Mapping[str, Any], checkpoint: Path, out: Path, split: str,
-                  threshold: float, label_round: int) -> None:
+                  threshold: float, label_round: int, ignore_from: float | None = None) -> None:
     """Detect on ``split`` with the detector at ``checkpoint`` → label store files in ``out``.
 
-    Boxes scoring below ``threshold`` are dropped; the files record ``round = label_round`` and
+    Boxes scoring below ``threshold`` are dropped, except those scoring at least ``ignore_from``
+    (when given), which are kept flagged ``ignore``; the files record ``round = label_round`` and
     ``source = "detector"``. Under DDP every rank writes the files of its own logs (the writer's
     teardown waits until every rank's files exist).
     """
@@ -427,6 +449,7 @@ def predict_round(cfg: Mapping[str, Any], checkpoint: Path, out: Path, split: st
     set_path(cfg, "data.init_args.predict_split", split)
     set_path(cfg, "prediction.output_dir", str(out))
     set_path(cfg, "prediction.score_threshold", float(threshold))
+    set_path(cfg, "prediction.ignore_from", None if ignore_from is None else float(ignore_from))
     set_path(cfg, "prediction.round", label_round)
     set_path(cfg, "prediction.source", "detector")
     cli = instantiate_cli(cfg)
@@ -451,5 +474,5 @@ def complete_store(store_dir: str | os.PathLike[str], source: Any, log_ids: Sequ
 
 __all__ = ["RefineOptions", "RefinedLog", "StepName", "complete_store", "fit_round",
            "initial_region", "log_poses", "min_frames_for_kept", "predict_round",
-           "refine_labels", "refine_log_labels", "round_config", "seed_labels", "step_seed",
-           "usable_partial"]
+           "refine_labels", "refine_log_labels", "round_config", "seed_labels", "split_ignored",
+           "step_seed", "usable_partial"]
