@@ -17,7 +17,8 @@ index).
     python benchmarks/rescore_logs.py --runs runs/r20_all --logs synth-008 ... synth-015 \\
         --num_logs 16 --out runs/r21_rescore
 
-Prints the two tables (all ranges, AP and recall) and writes them to ``OUT/rescore.md``; each
+Prints the tables of both suites (per range, as ``reproduce.py``'s) and the paper's claims
+(:func:`oyster.selftrain.aggregate.check_claims`) and writes them to ``OUT/rescore.md``; each
 row's metrics go to ``OUT/SUITE/seed_S/RUN/round_K.json`` (reused when present, so a killed run
 continues where it stopped).
 """
@@ -31,8 +32,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-HEADLINE = ("ap@iou0.3", "ap@iou0.5", "ap@iou0.7", "ap@dtc1", "recall@iou0.5", "recall@dtc1",
-            "ap@iou0.5/0-40m", "ap@iou0.5/40-80m")
 SPLIT = "rescore"
 
 
@@ -73,15 +72,27 @@ def score_store(store: Path, fit: dict[str, Any], logs: list[str]) -> dict[str, 
     return out
 
 
+def seed_store(work: Path, settings: Any) -> Path:
+    """Where the seed labels of a run's labeler go: shared by every run (and seed) with the same
+    labeler and parameters, in the ``--out`` folder (``work`` is ``OUT/SUITE/seed_S/RUN``). The
+    seed labels do not depend on the run seed (``oyster.selftrain.seed_reuse``)."""
+    import hashlib
+
+    key = json.dumps([settings.labeler, dict(settings.labeler_params)], sort_keys=True)
+    digest = hashlib.sha256(key.encode()).hexdigest()[:12]
+    return work.parents[2] / "seed_labels" / f"{settings.labeler}-{digest}"
+
+
 def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: list[str],
                 work: Path) -> dict[str, float]:
     """Metrics of round ``k``'s detector of ``run`` (``k = SEED``: its seed labeler) on
-    ``logs``; the store is written under ``work``."""
+    ``logs``; the store is written under ``work`` (seed labels: :func:`seed_store`)."""
     from oyster.selftrain import steps
     from oyster.selftrain.baselines import SEED
 
-    store = work / ("seed" if k == SEED else f"round_{k}")
+    store = seed_store(work, settings) if k == SEED else work / f"round_{k}"
     if not store.is_dir():
+        store.parent.mkdir(parents=True, exist_ok=True)
         tmp = store.with_name(store.name + ".tmp")
         if k == SEED:
             from oyster.config import source_spec
@@ -104,7 +115,7 @@ def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: lis
 
 
 def main(argv: list[str] | None = None) -> int:
-    from oyster.selftrain.aggregate import cell, mean_std
+    from oyster.selftrain.aggregate import aggregate, check_claims, claims_markdown, markdown_tables
     from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS, FINAL
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -117,18 +128,17 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     runs, out = Path(args.runs), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lines = [f"Rescored on {', '.join(args.logs)} (`benchmarks/rescore_logs.py --runs {runs}`); "
-             "mean ± sample std over the seeds, percent, all ranges.", ""]
+    lines = [f"Rescored on {', '.join(args.logs)} (`benchmarks/rescore_logs.py --runs {runs}`, "
+             "nothing retrained); mean ± sample std over the seeds, percent.", ""]
+    every: list[dict[str, Any]] = []
     for suite, rows in (("baselines", BASELINE_ROWS), ("ablation", ABLATION_ROWS)):
-        seeds = sorted(runs.glob(f"{suite}/seed_*"), key=lambda p: int(p.name.split("_")[1]))
-        table: list[str] = []
-        for row in rows:
-            if args.only is not None and row.label not in args.only:
-                continue
-            per_seed = []
-            for sd in seeds:
+        per_seed: dict[int, list[dict[str, Any]]] = {}
+        for sd in sorted(runs.glob(f"{suite}/seed_*"), key=lambda p: int(p.name.split("_")[1])):
+            seed = int(sd.name.split("_")[1])
+            for row in rows:
                 run = sd / row.run
-                if not (run / "config.yaml").is_file():
+                if (args.only is not None and row.label not in args.only) or not (
+                        run / "config.yaml").is_file():
                     continue
                 fit, settings = run_config(run, args.logs, args.num_logs)
                 k = settings.rounds if row.round == FINAL else row.round
@@ -142,14 +152,15 @@ def main(argv: list[str] | None = None) -> int:
                                     out / suite / sd.name / row.run)
                     cache.parent.mkdir(parents=True, exist_ok=True)
                     cache.write_text(json.dumps(m))
-                per_seed.append(m)
-            if not per_seed:
-                continue
-            cells = [cell(*mean_std([m[key] for m in per_seed])) for key in HEADLINE]
-            table.append(f"| {row.label} | {len(per_seed)} | " + " | ".join(cells) + " |")
-        if table:
-            lines += [f"| {suite} row | n | " + " | ".join(HEADLINE) + " |",
-                      "| --- | ---: | " + " | ".join("---:" for _ in HEADLINE) + " |", *table, ""]
+                per_seed.setdefault(seed, []).append(
+                    {"name": row.label, "label": row.label, "run": row.run, "round": k,
+                     "metrics": m})
+        if not per_seed:
+            continue
+        table = aggregate(per_seed)
+        every += table
+        lines += [f"### {suite}", "", markdown_tables(table), ""]
+    lines += [claims_markdown(check_claims(every)), ""]
     text = "\n".join(lines)
     print(text)
     (out / "rescore.md").write_text(text + "\n")

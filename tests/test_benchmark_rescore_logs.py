@@ -38,6 +38,8 @@ def test_rescoring_on_the_runs_own_validation_log_gives_the_runs_own_numbers(tmp
         assert {k: mine[k] for k in shared} == pytest.approx(
             {k: theirs[k] for k in shared}, nan_ok=True)
     assert 0.0 < det["recall@dtc1"] <= 1.0
+    (shared,) = (work / "seed_labels").iterdir()  # one store per labeler and parameters
+    assert shared.name.startswith("dbscan-")
     md = (work / "rescore.md").read_text()
     assert "| DBSCAN | 1 | " in md and "| DBSCAN + init-train | 1 | " in md
     # a second invocation reuses the stored metrics and writes the same page
