@@ -26,7 +26,6 @@ continues where it stopped).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 from pathlib import Path
@@ -43,8 +42,7 @@ def run_config(run: Path, logs: list[str], num_logs: int) -> tuple[dict[str, Any
     from oyster.selftrain.config import get_path, resolve_config, set_path
 
     raw = yaml.safe_load((run / "config.yaml").read_text())
-    fit, settings = resolve_config(raw)
-    fit = copy.deepcopy(fit)
+    fit, settings = resolve_config(raw)  # a fresh dict: edited in place below
     options = dict(get_path(fit, "data.init_args.source.options") or {})
     if "num_logs" in options:
         options["num_logs"] = max(int(options["num_logs"]), num_logs)
@@ -55,18 +53,33 @@ def run_config(run: Path, logs: list[str], num_logs: int) -> tuple[dict[str, Any
     return fit, settings
 
 
-def score_store(store: Path, fit: dict[str, Any], logs: list[str]) -> dict[str, float]:
-    """``evaluate_store`` of ``store`` on ``logs`` with the config's source and region."""
+_GROUND_TRUTH: dict[str, Any] = {}
+
+
+def ground_truth(fit: dict[str, Any]) -> Any:
+    """The :class:`~oyster.selftrain.evaluate.GroundTruthCache` of the config's source and
+    evaluation rule, one per distinct pair: every row of every seed is scored on the same
+    frames, which are read (and their ground truth built) once."""
     from oyster.config import evaluated_gt, source_spec
     from oyster.data.sources.base import build_source
     from oyster.selftrain.config import get_path
-    from oyster.selftrain.evaluate import GroundTruthCache, evaluate_store
+    from oyster.selftrain.evaluate import GroundTruthCache
+
+    key = json.dumps([get_path(fit, "data.init_args.source"),
+                      get_path(fit, "data.init_args.evaluated_gt")], sort_keys=True, default=str)
+    if key not in _GROUND_TRUTH:
+        _GROUND_TRUTH[key] = GroundTruthCache(build_source(source_spec(fit)), evaluated_gt(fit))
+    return _GROUND_TRUTH[key]
+
+
+def score_store(store: Path, fit: dict[str, Any], logs: list[str]) -> dict[str, float]:
+    """``evaluate_store`` of ``store`` on ``logs`` with the config's source and region."""
+    from oyster.selftrain.config import get_path
+    from oyster.selftrain.evaluate import evaluate_store
     from oyster.structures import Region
 
-    source = build_source(source_spec(fit))
-    gt = GroundTruthCache(source, evaluated_gt(fit))
     region = Region.coerce(get_path(fit, "data.init_args.grid.region"))
-    out = evaluate_store(str(store), logs, gt, region)
+    out = evaluate_store(str(store), logs, ground_truth(fit), region)
     if out is None:
         raise SystemExit(f"rescore_logs: no ground truth on {logs} ({store})")
     return out
@@ -95,14 +108,11 @@ def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: lis
         store.parent.mkdir(parents=True, exist_ok=True)
         tmp = store.with_name(store.name + ".tmp")
         if k == SEED:
-            from oyster.config import source_spec
-            from oyster.data.sources.base import build_source
             from oyster.registry import LABELERS
 
-            source = build_source(source_spec(fit))
             labeler = LABELERS.build(settings.labeler, **dict(settings.labeler_params))
-            steps.seed_labels(labeler, source, logs, tmp, settings.labeler, progress=False,
-                              params=dict(settings.labeler_params))
+            steps.seed_labels(labeler, ground_truth(fit).source, logs, tmp, settings.labeler,
+                              progress=False, params=dict(settings.labeler_params))
         else:
             ckpt = run / f"round_{k}" / "checkpoints" / "last.ckpt"
             if not ckpt.is_file():

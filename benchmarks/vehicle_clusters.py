@@ -55,15 +55,12 @@ def frame_vehicles(labeler, frame, rule, max_range: float, min_points: int
     import torch
 
     from oyster.geometry import bev_iou, points_in_boxes
-    from oyster.labelers.boxes import boxes_from_clusters
 
     gt = rule.targets(frame)
     if gt is None or not len(gt) or gt.label is None:
         return []
     kept, labels, ground = labeler.cluster_points(frame.points)
-    boxes = boxes_from_clusters(kept, labels, ground_height=ground.height,
-                                criterion=labeler.criterion, heading_step=labeler.heading_step,
-                                min_area=labeler.min_area, max_size=labeler.max_size)
+    boxes = labeler.cluster_boxes(kept, labels, ground)
     vehicle = (~gt.ignore) & (np.asarray(gt.label, str) == "vehicle")
     vehicle &= np.hypot(gt.bev[:, 0], gt.bev[:, 1]) <= max_range
     idx = np.nonzero(vehicle)[0]

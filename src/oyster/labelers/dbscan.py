@@ -114,6 +114,12 @@ class DBSCANLabeler:
         kept, labels, ground = self.cluster_points(points)
         if len(kept) == 0:
             return empty_boxes()
+        return self.cluster_boxes(kept, labels, ground, context=context)
+
+    def cluster_boxes(self, kept: np.ndarray, labels: np.ndarray, ground: object,
+                      context: str = "") -> Boxes:
+        """The boxes of :meth:`cluster_points`' result: one L-shape fit per cluster that passes
+        the size filters (``min_area``, ``max_size``), with this labeler's criterion."""
         return boxes_from_clusters(
             kept, labels, ground_height=ground.height, criterion=self.criterion,
             heading_step=self.heading_step, min_area=self.min_area, max_size=self.max_size,
