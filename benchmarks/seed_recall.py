@@ -248,8 +248,6 @@ def score(preds: dict[str, list[Boxes]], gt: dict[str, list[Boxes | None]],
 
 def cluster_stats(labeler: Any, source: Any, log_id: str) -> dict[str, float]:
     """Score-graph clusters of a ``pp_score`` labeler on every frame of ``log_id``."""
-    from oyster.labelers.boxes import boxes_from_clusters
-
     n = source.num_frames(log_id)
     prepared: dict[int, tuple] = {}
     sizes, extents, n_clusters, n_persistent, n_boxes = [], [], [], [], []
@@ -273,11 +271,7 @@ def cluster_stats(labeler: Any, source: Any, log_id: str) -> dict[str, float]:
             big = int(np.argmax(size))
             xy = pts[labels == big, :2]
             extents.append(float(np.max(xy.max(0) - xy.min(0))))
-        n_boxes.append(len(boxes_from_clusters(pts, labels, ground_height=fit.height,
-                                               criterion=labeler.criterion,
-                                               heading_step=labeler.heading_step,
-                                               min_area=labeler.min_area,
-                                               max_size=labeler.max_size)))
+        n_boxes.append(len(labeler.cluster_boxes(pts, labels, fit)))
     all_sizes = np.concatenate(sizes) if sizes else np.zeros(1)
     return {
         "clusters/frame": float(np.mean(n_clusters)),

@@ -342,10 +342,17 @@ class PPScoreLabeler:
             return empty_boxes()
         if self.keep == "ephemeral":
             labels = np.where((labels >= 0) & ~persistent[np.maximum(labels, 0)], labels, -1)
+        return self.cluster_boxes(pts, labels, fit, context=frame.where)
+
+    def cluster_boxes(self, pts: np.ndarray, labels: np.ndarray, ground: GroundFit,
+                      context: str = "") -> Boxes:
+        """One L-shape fit per cluster of ``labels`` (``(M,)`` int, -1 noise, over the
+        non-ground ``pts``, ``(M, 3+)`` float, ego frame, metres) that passes the size filters
+        (``min_area``, ``max_size``), with this labeler's criterion; no persistence filter."""
         return boxes_from_clusters(
-            pts, labels, ground_height=fit.height, criterion=self.criterion,
+            pts, labels, ground_height=ground.height, criterion=self.criterion,
             heading_step=self.heading_step, min_area=self.min_area, max_size=self.max_size,
-            context=frame.where,
+            context=context,
         )
 
 
