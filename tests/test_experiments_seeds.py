@@ -138,11 +138,16 @@ def test_table1_order_and_the_oyster_claims():
             == "yes (Δ < 1 std)")
     assert _claim(claims, "DBSCAN < MODEST (1 traversal)").holds is True
     assert _claim(claims, "MODEST (1 traversal) < DBSCAN + init-train").holds is True
+    assert _claim(claims, "PP score < MODEST (1 traversal)").verdict == "yes"  # 3 < 8.5
+    assert _claim(claims, "MODEST (1 traversal) < PP score + init-train").holds is True
     best = _claim(claims, "OYSTER above every other row of Table 1")
     assert best.holds is True and "− PP score + init-train 13.5 ± 0.7" in best.measured
     values["PP score + init-train"] = [0.10, 0.10]
     assert _claim(check_claims(_agg(values)),
                   "DBSCAN + init-train < PP score + init-train").holds is False
+    values["MODEST (1 traversal)"] = [0.11, 0.12]  # 11.5 > 10: above PP score + init-train
+    assert _claim(check_claims(_agg(values)),
+                  "MODEST (1 traversal) < PP score + init-train").holds is False
     # One seed: no std, the tolerance is 0, and the verdict says so.
     one = check_claims(agg.aggregate({0: [_row("M1", 0.1), _row("M2", 0.09)]}))
     assert _claim(one, "M2 ≥ M1 within 1 std").verdict == "no (one seed: no std)"

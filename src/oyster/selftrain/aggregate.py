@@ -19,8 +19,9 @@ bare mean). A NaN value in any of the n seeds (no ground truth in a range bucket
 * OYSTER ≥ 2 × DBSCAN + init-train (the means);
 * the order of the paper's Table 1 (PandaSet, and AV2 agrees): DBSCAN < PP score, PP score < PP
   score + init-train, DBSCAN + init-train < PP score + init-train, DBSCAN < MODEST < DBSCAN +
-  init-train, and OYSTER above every other row; by the means, with ``(Δ < 1 std)`` added where the
-  difference is smaller than the combined std (the order holds, but within the seed noise).
+  init-train, PP score < MODEST < PP score + init-train, and OYSTER above every other row; by
+  the means, with ``(Δ < 1 std)`` added where the difference is smaller than the combined std
+  (the order holds, but within the seed noise).
 """
 
 from __future__ import annotations
@@ -184,13 +185,18 @@ _ALIASES: dict[str, tuple[str, ...]] = {
     "OYSTER": ("OYSTER (ours)", "M6"),
     "DBSCAN + init-train": ("DBSCAN + init-train", "M1"),
 }
-# (lower, higher) pairs of the paper's Table 1 at AP IoU 0.5 (PandaSet; AV2 has the same order).
+# (lower, higher) pairs of the paper's Table 1 at AP IoU 0.5 (PandaSet; AV2 has the same order):
+# DBSCAN < PP score < MODEST < DBSCAN + init-train < PP score + init-train in both (PandaSet
+# 1.1 < 2.0 < 7.5 < 12.0 < 14.0, AV2 1.0 < 2.5 < 9.9 < 10.7 < 15.8). DBSCAN + self-train is
+# left out: it is above MODEST on PandaSet (12.3) and below it on AV2 (9.1).
 TABLE1_ORDER: tuple[tuple[str, str], ...] = (
     ("DBSCAN", "PP score"),
     ("PP score", "PP score + init-train"),
     ("DBSCAN + init-train", "PP score + init-train"),
     ("DBSCAN", "MODEST (1 traversal)"),
     ("MODEST (1 traversal)", "DBSCAN + init-train"),
+    ("PP score", "MODEST (1 traversal)"),
+    ("MODEST (1 traversal)", "PP score + init-train"),
 )
 OYSTER_ABOVE: tuple[str, ...] = ("DBSCAN", "DBSCAN + init-train", "DBSCAN + self-train",
                                  "PP score", "PP score + init-train", "MODEST (1 traversal)")
