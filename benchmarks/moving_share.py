@@ -66,11 +66,27 @@ def av2_moving(log_dir: Path, region: Any, speed: float) -> dict[str, tuple[int,
             for k, m in out.items()}
 
 
+def log_moving(source: Any, gt_cache: Any, log: str, region: Any,
+               speed: float) -> tuple[int, int]:
+    """``(counted boxes, moving boxes)`` of one log of ``source``: the evaluation's ground truth
+    (``gt_cache``, a :class:`~oyster.selftrain.evaluate.GroundTruthCache`) without its ignored
+    boxes, centre in ``region``, speed known (a track seen in two frames or more)."""
+    from seed_recall import moving_flags
+
+    gt = gt_cache.log(log)
+    n = moving = 0
+    for g, flags in zip(gt, moving_flags(source, log, gt, speed), strict=True):
+        if g is None or flags is None:
+            continue
+        keep = ~g.ignore & region.contains(np.column_stack([g.x, g.y])) & (flags >= 0)
+        n += int(keep.sum())
+        moving += int((flags[keep] == 1).sum())
+    return n, moving
+
+
 def source_moving(cfg: Any, region: Any, speed: float) -> dict[str, tuple[int, float]]:
     """``{split: (counted boxes, moving share)}`` for the config's splits (the evaluation's
     ground truth and ignore rule)."""
-    from seed_recall import moving_flags
-
     from oyster.config import evaluated_gt, source_spec, splits
     from oyster.data.sources.base import build_source
     from oyster.selftrain.evaluate import GroundTruthCache
@@ -79,17 +95,10 @@ def source_moving(cfg: Any, region: Any, speed: float) -> dict[str, tuple[int, f
     gt_cache = GroundTruthCache(source, evaluated_gt(cfg))
     out = {}
     for split, logs in splits(cfg, source).items():
-        n = moving = 0
-        for log in logs:
-            gt = gt_cache.log(log)
-            for g, flags in zip(gt, moving_flags(source, log, gt, speed), strict=True):
-                if g is None or flags is None:
-                    continue
-                keep = ~g.ignore & region.contains(np.column_stack([g.x, g.y])) & (flags >= 0)
-                n += int(keep.sum())
-                moving += int((flags[keep] == 1).sum())
+        counts = [log_moving(source, gt_cache, log, region, speed) for log in logs]
+        n = sum(c[0] for c in counts)
         if n:
-            out[split] = (n, moving / n)
+            out[split] = (n, sum(c[1] for c in counts) / n)
     return out
 
 

@@ -19,8 +19,14 @@ index).
 
 Prints the tables of both suites (per range, as ``reproduce.py``'s) and the paper's claims
 (:func:`oyster.selftrain.aggregate.check_claims`) and writes them to ``OUT/rescore.md``; each
-row's metrics go to ``OUT/SUITE/seed_S/RUN/round_K.json`` (reused when present, so a killed run
-continues where it stopped).
+row's metrics go to ``OUT/SUITE/seed_S/RUN/round_K.json`` with the logs they were scored on (reused
+when the logs are the same, so a killed run continues where it stopped). A store is completed log
+by log: asked for more logs, an invocation detects (or labels) only the logs the row's store
+lacks, and ``--reuse`` links the files other rescoring folders of the same runs already hold
+(stores are per log, ``LOG.parquet``; detection and seed labelling are deterministic per log):
+
+    python benchmarks/rescore_logs.py --runs runs/r20_all --logs synth-006 ... synth-023 \\
+        --num_logs 24 --out runs/r22_all --reuse runs/r21_rescore runs/r22_more
 """
 
 from __future__ import annotations
@@ -96,32 +102,97 @@ def seed_store(work: Path, settings: Any) -> Path:
     return work.parents[2] / "seed_labels" / f"{settings.labeler}-{digest}"
 
 
-def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: list[str],
-                work: Path) -> dict[str, float]:
-    """Metrics of round ``k``'s detector of ``run`` (``k = SEED``: its seed labeler) on
-    ``logs``; the store is written under ``work`` (seed labels: :func:`seed_store`)."""
+def store_logs(store: Path) -> set[str]:
+    """The logs a label store folder holds (one ``LOG.parquet`` each; none if no folder)."""
+    from oyster.labelstore import SUFFIX
+
+    return {p.name[: -len(SUFFIX)] for p in store.glob(f"*{SUFFIX}")} if store.is_dir() else set()
+
+
+def link_reused(store: Path, out: Path, reuse: list[Path], logs: list[str]) -> None:
+    """Hard-link (copy across file systems) into ``store`` the files of ``logs`` that an earlier
+    rescoring folder of ``reuse`` holds at the same place (``store`` relative to ``out``)."""
+    import os
+    import shutil
+
+    from oyster.labelstore import SUFFIX
+
+    rel = store.relative_to(out)
+    for log in sorted(set(logs) - store_logs(store)):
+        for folder in reuse:
+            src = folder / rel / f"{log}{SUFFIX}"
+            if src.is_file():
+                store.mkdir(parents=True, exist_ok=True)
+                dst = store / src.name
+                try:
+                    os.link(src, dst)
+                except OSError:
+                    shutil.copy2(src, dst)
+                break
+
+
+def fill_store(store: Path, run: Path, k: int, fit: dict[str, Any], settings: Any,
+               logs: list[str], work: Path) -> None:
+    """Label (``k = SEED``: the run's seed labeler) or detect (round ``k``'s checkpoint) the logs
+    of ``logs`` that ``store`` lacks, and move their files in; every log gets a file (frames
+    without boxes are written empty), so a finished log is never done twice."""
     from oyster.selftrain import steps
+    from oyster.selftrain.baselines import SEED
+    from oyster.selftrain.config import get_path, set_path
+
+    missing = sorted(set(logs) - store_logs(store))
+    if not missing:
+        return
+    tmp = store.with_name(store.name + ".tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)  # a killed invocation's partial files
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    if k == SEED:
+        from oyster.registry import LABELERS
+
+        labeler = LABELERS.build(settings.labeler, **dict(settings.labeler_params))
+        steps.seed_labels(labeler, ground_truth(fit).source, missing, tmp, settings.labeler,
+                          progress=False, params=dict(settings.labeler_params))
+    else:
+        ckpt = run / f"round_{k}" / "checkpoints" / "last.ckpt"
+        if not ckpt.is_file():
+            raise SystemExit(f"rescore_logs: {ckpt} is missing (run not finished?)")
+        cfg = steps.round_config(fit, int(fit["seed_everything"]), k, "eval", work / ".lightning")
+        splits = dict(get_path(cfg, "data.init_args.splits") or {})
+        splits[SPLIT] = missing
+        set_path(cfg, "data.init_args.splits", splits)
+        steps.predict_round(cfg, ckpt, tmp, SPLIT, 0.0, k)
+        steps.complete_store(tmp, ground_truth(fit).source, missing, k)
+    store.mkdir(parents=True, exist_ok=True)
+    for f in sorted(tmp.iterdir()):
+        f.rename(store / f.name)
+    tmp.rmdir()
+
+
+def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: list[str],
+                work: Path, reuse: list[Path] | None = None) -> dict[str, float]:
+    """Metrics of round ``k``'s detector of ``run`` (``k = SEED``: its seed labeler) on
+    ``logs``; the store is ``work/round_K`` (seed labels: :func:`seed_store`), filled with the
+    logs it lacks: first from the same place in the ``reuse`` folders, then computed."""
     from oyster.selftrain.baselines import SEED
 
     store = seed_store(work, settings) if k == SEED else work / f"round_{k}"
-    if not store.is_dir():
-        store.parent.mkdir(parents=True, exist_ok=True)
-        tmp = store.with_name(store.name + ".tmp")
-        if k == SEED:
-            from oyster.registry import LABELERS
-
-            labeler = LABELERS.build(settings.labeler, **dict(settings.labeler_params))
-            steps.seed_labels(labeler, ground_truth(fit).source, logs, tmp, settings.labeler,
-                              progress=False, params=dict(settings.labeler_params))
-        else:
-            ckpt = run / f"round_{k}" / "checkpoints" / "last.ckpt"
-            if not ckpt.is_file():
-                raise SystemExit(f"rescore_logs: {ckpt} is missing (run not finished?)")
-            cfg = steps.round_config(fit, int(fit["seed_everything"]), k, "eval",
-                                     work / ".lightning")
-            steps.predict_round(cfg, ckpt, tmp, SPLIT, 0.0, k)
-        tmp.rename(store)
+    if reuse:
+        link_reused(store, work.parents[2], reuse, logs)
+    fill_store(store, run, k, fit, settings, logs, work)
     return score_store(store, fit, logs)
+
+
+def cached_metrics(path: Path, logs: list[str]) -> dict[str, float] | None:
+    """The metrics stored at ``path`` if they were scored on exactly ``logs``, else None."""
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text())
+    if data.get("logs") != sorted(logs):
+        return None  # scored on other logs (or the earlier format without the log list)
+    return data["metrics"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,8 +206,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="give the synthetic source at least this many logs")
     ap.add_argument("--out", required=True, help="folder for the stores, metrics and rescore.md")
     ap.add_argument("--only", nargs="*", default=None, help="rows to score (default: all found)")
+    ap.add_argument("--reuse", nargs="*", default=[],
+                    help="earlier --out folders of the same runs: their stores' files of the "
+                         "logs asked for are linked, not computed again")
     args = ap.parse_args(argv)
     runs, out = Path(args.runs), Path(args.out)
+    reuse = [Path(r) for r in args.reuse]
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"Rescored on {', '.join(args.logs)} (`benchmarks/rescore_logs.py --runs {runs}`, "
              "nothing retrained); mean ± sample std over the seeds, percent.", ""]
@@ -153,15 +228,14 @@ def main(argv: list[str] | None = None) -> int:
                 fit, settings = run_config(run, args.logs, args.num_logs)
                 k = settings.rounds if row.round == FINAL else row.round
                 cache = out / suite / sd.name / row.run / f"round_{k}.json"
-                if cache.is_file():
-                    m = json.loads(cache.read_text())
-                else:
+                m = cached_metrics(cache, args.logs)
+                if m is None:
                     print(f"rescore_logs: {suite}/{sd.name}/{row.run} round {k} ({row.label})",
                           file=sys.stderr)
                     m = row_metrics(run.resolve(), k, fit, settings, args.logs,
-                                    out / suite / sd.name / row.run)
+                                    out / suite / sd.name / row.run, reuse)
                     cache.parent.mkdir(parents=True, exist_ok=True)
-                    cache.write_text(json.dumps(m))
+                    cache.write_text(json.dumps({"logs": sorted(args.logs), "metrics": m}))
                 per_seed.setdefault(seed, []).append(
                     {"name": row.label, "label": row.label, "run": row.run, "round": k,
                      "metrics": m})

@@ -32,6 +32,8 @@ def test_rescoring_on_the_runs_own_validation_log_gives_the_runs_own_numbers(tmp
     cached = work / "baselines" / "seed_0" / "dbscan_st"
     seed = json.loads((cached / "round_-1.json").read_text())
     det = json.loads((cached / "round_0.json").read_text())
+    assert seed["logs"] == det["logs"] == ["synth-001"]
+    seed, det = seed["metrics"], det["metrics"]
     for mine, theirs in ((seed, own["seed_val"]), (det, own["detector_val"])):
         shared = [k for k in mine if not k.startswith("box/")]
         assert shared and all(k in theirs for k in shared)
@@ -46,3 +48,16 @@ def test_rescoring_on_the_runs_own_validation_log_gives_the_runs_own_numbers(tmp
     assert rescore.main(["--runs", str(out), "--logs", "synth-001", "--out", str(work),
                          "--only", "DBSCAN", "DBSCAN + init-train"]) == 0
     assert (work / "rescore.md").read_text() == md
+    # Asked for one more log, the same folder detects that log only (synth-001's file is not
+    # written again) and scores both: the cached metrics of one log are not taken for two.
+    first = cached / "round_0" / "synth-001.parquet"
+    stamp = first.stat().st_mtime_ns
+    assert rescore.main(["--runs", str(out), "--logs", "synth-001", "synth-002",
+                         "--num_logs", "3", "--out", str(work),
+                         "--only", "DBSCAN", "DBSCAN + init-train"]) == 0
+    assert first.stat().st_mtime_ns == stamp
+    assert sorted(p.name for p in (cached / "round_0").iterdir()) == [
+        "synth-001.parquet", "synth-002.parquet"]
+    two = json.loads((cached / "round_0.json").read_text())
+    assert two["logs"] == ["synth-001", "synth-002"] and two["metrics"] != det
+    assert (work / "rescore.md").read_text() != md
