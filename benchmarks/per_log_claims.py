@@ -176,10 +176,11 @@ def fit_line(x: Sequence[float], y: Sequence[float]) -> LineFit:
     return LineFit(slope, intercept, s, len(xs), float(xm), sxx)
 
 
-def seed_mean(per_seed: dict[int, dict[str, float]], key: str) -> float:
-    """The mean over seeds of one row's ``key`` on one log (NaN where a seed lacks it)."""
+def seed_mean(per_seed: dict[int, dict[str, float]], key: str, seeds: int) -> float:
+    """The mean over seeds of one row's ``key`` on one log: NaN unless all ``seeds`` seeds
+    scored it (a log rescored for some seeds only is left out, not averaged over fewer)."""
     vals = [m.get(key, math.nan) for m in per_seed.values()]
-    return float(np.mean(vals)) if vals else math.nan
+    return float(np.mean(vals)) if vals and len(vals) == seeds else math.nan
 
 
 def ordering_fits(ap_of: dict[str, dict[str, float]], moving: dict[str, float]
@@ -243,6 +244,10 @@ def write_figure(path: Path, facts: dict[str, dict[str, float]],
     plt.close(fig)
 
 
+def _num(v: float) -> str:
+    return "–" if math.isnan(v) else f"{v:.1f}"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True, help="the benchmarks/reproduce.py --out folder")
@@ -284,8 +289,16 @@ def main(argv: list[str] | None = None) -> int:
         facts_file.write_text(json.dumps(facts, sort_keys=True))
 
     labels = list(table)
-    ap_of = {lab: {g: 100 * seed_mean(table[lab][g], KEY) for g in table[lab]} for lab in labels}
+    n_seeds = {lab: max(len(s) for s in table[lab].values()) for lab in labels}
+    ap_of = {lab: {g: v for g in table[lab]
+                   if not math.isnan(v := 100 * seed_mean(table[lab][g], KEY, n_seeds[lab]))}
+             for lab in labels}
     diffs, fits = ordering_fits(ap_of, {g: facts[g]["moving"] for g in logs})
+    # The same fits without the logs whose ego is parked: a parked ego sees one scene all log
+    # long, a second way a log can favour or hurt a row besides its moving share.
+    _, fits_driving = ordering_fits(ap_of, {g: facts[g]["moving"] for g in logs
+                                            if facts[g]["ego_path_m"] >= PARKED_PATH_M})
+    n_driving = sum(facts[g]["ego_path_m"] >= PARKED_PATH_M for g in logs)
 
     with (out / "per_log.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
@@ -294,8 +307,8 @@ def main(argv: list[str] | None = None) -> int:
             w.writerow([g, facts[g]["boxes"], f"{facts[g]['moving']:.4f}",
                         f"{facts[g]['ego_path_m']:.1f}",
                         *(f"{ap_of[lab].get(g, math.nan):.2f}" for lab in labels)])
-    n_seeds = max(len(s) for by_log in table.values() for s in by_log.values())
-    lines = [f"AP@IoU 0.5 (all ranges, percent) per log, mean over {n_seeds} seeds; "
+    lines = [f"AP@IoU 0.5 (all ranges, percent) per log, mean over {max(n_seeds.values())} "
+             "seeds (– : not rescored on the log for every seed); "
              f"`benchmarks/per_log_claims.py --runs {runs} --rescored "
              f"{' '.join(args.rescored)}`.", "",
              "| log | boxes | moving | ego path m | " + " | ".join(labels) + " |",
@@ -304,26 +317,29 @@ def main(argv: list[str] | None = None) -> int:
         f = facts[g]
         lines.append(f"| {g} | {f['boxes']} | {100 * f['moving']:.1f} % | "
                      f"{f['ego_path_m']:.0f} | "
-                     + " | ".join(f"{ap_of[lab].get(g, math.nan):.1f}" for lab in labels) + " |")
+                     + " | ".join(_num(ap_of[lab].get(g, math.nan)) for lab in labels) + " |")
     shares = np.array([facts[g]["moving"] for g in logs])
     lines += ["", f"Per ordering `lower < higher`: the per-log difference higher − lower (points) "
               f"fitted against the moving share (least squares over the logs; ± one standard "
               f"error of the fitted mean); logs' mean share {100 * shares.mean():.1f} %.", "",
               "| ordering | logs where it holds | slope per 10 % moving | at the logs' mean "
-              f"share | at {100 * args.at:.1f} % moving | Δ = 0 at |",
-              "| --- | ---: | ---: | ---: | ---: | ---: |"]
+              f"share | at {100 * args.at:.1f} % moving | Δ = 0 at | at {100 * args.at:.1f} % "
+              f"moving, the {n_driving} logs whose ego drives |",
+              "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for (lo, hi), d in diffs.items():
         held = sum(v > 0 for v in d.values())
         if (lo, hi) not in fits:
-            lines.append(f"| {lo} < {hi} | {held} / {len(d)} | n/a | n/a | n/a | n/a |")
+            lines.append(f"| {lo} < {hi} | {held} / {len(d)} | n/a | n/a | n/a | n/a | n/a |")
             continue
         ft = fits[(lo, hi)]
         (mid, mid_se), (at, at_se) = ft.at(float(shares.mean())), ft.at(args.at)
         cross = ft.crossing()
         cross_s = f"{100 * cross:.0f} %" if 0.0 <= cross <= 1.0 else "outside 0-100 %"
+        drv = fits_driving.get((lo, hi))
+        drv_s = "n/a" if drv is None else "{:+.1f} ± {:.1f}".format(*drv.at(args.at))
         lines.append(f"| {lo} < {hi} | {held} / {len(d)} | {ft.slope / 10:+.1f} ± "
                      f"{ft.slope_se / 10:.1f} | {mid:+.1f} ± {mid_se:.1f} | {at:+.1f} ± "
-                     f"{at_se:.1f} | {cross_s} |")
+                     f"{at_se:.1f} | {cross_s} | {drv_s} |")
     text = "\n".join(lines)
     (out / "per_log.md").write_text(text + "\n")
     write_figure(out / "per_log.png", facts, diffs, fits, args.at)

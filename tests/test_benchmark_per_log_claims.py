@@ -73,6 +73,13 @@ def test_orderings_differences_and_fits():
     assert ("DBSCAN", "PP score") not in diffs
 
 
+def test_seed_mean_needs_every_seed():
+    pl = load_benchmark("per_log_claims")
+    per_seed = {0: {"ap@iou0.5": 0.1}, 2: {"ap@iou0.5": 0.3}}
+    assert pl.seed_mean(per_seed, "ap@iou0.5", 2) == pytest.approx(0.2)
+    assert math.isnan(pl.seed_mean(per_seed, "ap@iou0.5", 3))  # seed 1 did not score the log
+
+
 @pytest.mark.slow  # one real training (~10 s)
 def test_per_log_scores_of_a_single_log_equal_the_pooled_ones(tmp_path):
     out = tmp_path / "repro"
