@@ -85,32 +85,21 @@ def find_stores(runs: Path, rescored: Path) -> Iterator[Store]:
                     yield Store(suite, int(sd.name.split("_")[1]), row.label, path, run)
 
 
-def store_logs(path: Path) -> list[str]:
-    """The logs a label store holds (one ``LOG.parquet`` each)."""
-    return sorted(p.stem for p in path.glob("*.parquet"))
-
-
 def per_log_metrics(store: Store, logs: Sequence[str], num_logs: int,
                     cache: Path) -> dict[str, dict[str, float]]:
-    """``{log: metrics}`` of ``store`` scored on each log alone; kept in ``cache`` (JSON)."""
-    from rescore_logs import ground_truth, run_config
-
-    from oyster.selftrain.config import get_path
-    from oyster.selftrain.evaluate import evaluate_store
-    from oyster.structures import Region
+    """``{log: metrics}`` of ``store`` scored on each log alone (``rescore_logs.score_store``);
+    kept in ``cache`` (JSON)."""
+    from rescore_logs import run_config, score_store
 
     done = json.loads(cache.read_text()) if cache.is_file() else {}
     todo = [log for log in logs if log not in done]
     if todo:
         fit, _ = run_config(store.run, list(logs), num_logs)
-        region = Region.coerce(get_path(fit, "data.init_args.grid.region"))
         for log in todo:
-            m = evaluate_store(str(store.path), [log], ground_truth(fit), region)
-            if m is not None:
-                done[log] = m
+            done[log] = score_store(store.path, fit, [log])
         cache.parent.mkdir(parents=True, exist_ok=True)
         cache.write_text(json.dumps(done, sort_keys=True))
-    return {log: done[log] for log in logs if log in done}
+    return {log: done[log] for log in logs}
 
 
 def log_facts(run: Path, logs: Sequence[str], num_logs: int, speed: float
@@ -249,6 +238,8 @@ def _num(v: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from rescore_logs import store_logs
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True, help="the benchmarks/reproduce.py --out folder")
     ap.add_argument("--rescored", nargs="+", required=True,
@@ -269,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     a_run: Path | None = None
     for folder in map(Path, args.rescored):
         for st in find_stores(runs, folder):
-            logs = store_logs(st.path)
+            logs = sorted(store_logs(st.path))
             rel = st.path.relative_to(folder)
             # a seed-label store is shared by the seeds: one cache file, scored once
             cache = out / "metrics" / folder.name / rel.with_name(f"{rel.name}.json")
