@@ -67,22 +67,13 @@ class Store:
 
 def find_stores(runs: Path, rescored: Path) -> Iterator[Store]:
     """Every row's store that ``rescore_logs.py --runs runs --out rescored`` wrote."""
-    from rescore_logs import run_config, seed_store
+    from rescore_logs import row_round, row_store, run_config, run_rows
 
-    from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS, FINAL, SEED
-
-    for suite, rows in (("baselines", BASELINE_ROWS), ("ablation", ABLATION_ROWS)):
-        for sd in sorted(runs.glob(f"{suite}/seed_*"), key=lambda p: int(p.name.split("_")[1])):
-            for row in rows:
-                run = sd / row.run
-                if not (run / "config.yaml").is_file():
-                    continue
-                work = rescored / suite / sd.name / row.run
-                _, settings = run_config(run, [], 0)
-                k = settings.rounds if row.round == FINAL else row.round
-                path = seed_store(work, settings) if k == SEED else work / f"round_{k}"
-                if path.is_dir():
-                    yield Store(suite, int(sd.name.split("_")[1]), row.label, path, run)
+    for suite, sd, row, run in run_rows(runs):
+        _, settings = run_config(run, [], 0)
+        path = row_store(rescored / suite / sd.name / row.run, settings, row_round(row, settings))
+        if path.is_dir():
+            yield Store(suite, int(sd.name.split("_")[1]), row.label, path, run)
 
 
 def per_log_metrics(store: Store, logs: Sequence[str], num_logs: int,
@@ -238,7 +229,7 @@ def _num(v: float) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rescore_logs import store_logs
+    from oyster.labelstore import LabelStore
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True, help="the benchmarks/reproduce.py --out folder")
@@ -260,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     a_run: Path | None = None
     for folder in map(Path, args.rescored):
         for st in find_stores(runs, folder):
-            logs = sorted(store_logs(st.path))
+            logs = LabelStore(st.path).logs()
             rel = st.path.relative_to(folder)
             # a seed-label store is shared by the seeds: one cache file, scored once
             cache = out / "metrics" / folder.name / rel.with_name(f"{rel.name}.json")

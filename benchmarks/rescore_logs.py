@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -102,25 +103,18 @@ def seed_store(work: Path, settings: Any) -> Path:
     return work.parents[2] / "seed_labels" / f"{settings.labeler}-{digest}"
 
 
-def store_logs(store: Path) -> set[str]:
-    """The logs a label store folder holds (one ``LOG.parquet`` each; none if no folder)."""
-    from oyster.labelstore import SUFFIX
-
-    return {p.name[: -len(SUFFIX)] for p in store.glob(f"*{SUFFIX}")} if store.is_dir() else set()
-
-
 def link_reused(store: Path, out: Path, reuse: list[Path], logs: list[str]) -> None:
     """Hard-link (copy across file systems) into ``store`` the files of ``logs`` that an earlier
     rescoring folder of ``reuse`` holds at the same place (``store`` relative to ``out``)."""
     import os
     import shutil
 
-    from oyster.labelstore import SUFFIX
+    from oyster.labelstore import LabelStore
 
     rel = store.relative_to(out)
-    for log in sorted(set(logs) - store_logs(store)):
+    for log in sorted(set(logs) - set(LabelStore(store).logs())):
         for folder in reuse:
-            src = folder / rel / f"{log}{SUFFIX}"
+            src = LabelStore(folder / rel).path(log)
             if src.is_file():
                 store.mkdir(parents=True, exist_ok=True)
                 dst = store / src.name
@@ -136,11 +130,12 @@ def fill_store(store: Path, run: Path, k: int, fit: dict[str, Any], settings: An
     """Label (``k = SEED``: the run's seed labeler) or detect (round ``k``'s checkpoint) the logs
     of ``logs`` that ``store`` lacks, and move their files in; every log gets a file (frames
     without boxes are written empty), so a finished log is never done twice."""
+    from oyster.labelstore import LabelStore
     from oyster.selftrain import steps
     from oyster.selftrain.baselines import SEED
     from oyster.selftrain.config import get_path, set_path
 
-    missing = sorted(set(logs) - store_logs(store))
+    missing = sorted(set(logs) - set(LabelStore(store).logs()))
     if not missing:
         return
     tmp = store.with_name(store.name + ".tmp")
@@ -171,14 +166,41 @@ def fill_store(store: Path, run: Path, k: int, fit: dict[str, Any], settings: An
     tmp.rmdir()
 
 
+def run_rows(runs: Path, only: list[str] | None = None) -> Iterator[tuple[str, Path, Any, Path]]:
+    """``(suite, seed folder, row, run folder)`` of every table row (``--only``: those labels)
+    whose run a ``reproduce.py --out`` folder holds (``SUITE/seed_S/RUN/config.yaml``), suites
+    in table order, seeds in numeric order."""
+    from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS
+
+    for suite, rows in (("baselines", BASELINE_ROWS), ("ablation", ABLATION_ROWS)):
+        for sd in sorted(runs.glob(f"{suite}/seed_*"), key=lambda p: int(p.name.split("_")[1])):
+            for row in rows:
+                run = sd / row.run
+                if (only is None or row.label in only) and (run / "config.yaml").is_file():
+                    yield suite, sd, row, run
+
+
+def row_round(row: Any, settings: Any) -> int:
+    """The round a table row reads (its run's last for ``FINAL``; ``SEED`` for seed labels)."""
+    from oyster.selftrain.baselines import FINAL
+
+    return settings.rounds if row.round == FINAL else row.round
+
+
+def row_store(work: Path, settings: Any, k: int) -> Path:
+    """The store of round ``k`` of the run rescored in ``work`` (``OUT/SUITE/seed_S/RUN``):
+    ``work/round_K``, or for ``k = SEED`` the shared :func:`seed_store`."""
+    from oyster.selftrain.baselines import SEED
+
+    return seed_store(work, settings) if k == SEED else work / f"round_{k}"
+
+
 def row_metrics(run: Path, k: int, fit: dict[str, Any], settings: Any, logs: list[str],
                 work: Path, reuse: list[Path] | None = None) -> dict[str, float]:
     """Metrics of round ``k``'s detector of ``run`` (``k = SEED``: its seed labeler) on
-    ``logs``; the store is ``work/round_K`` (seed labels: :func:`seed_store`), filled with the
-    logs it lacks: first from the same place in the ``reuse`` folders, then computed."""
-    from oyster.selftrain.baselines import SEED
-
-    store = seed_store(work, settings) if k == SEED else work / f"round_{k}"
+    ``logs``; the store (:func:`row_store`) is filled with the logs it lacks: first from the
+    same place in the ``reuse`` folders, then computed."""
+    store = row_store(work, settings, k)
     if reuse:
         link_reused(store, work.parents[2], reuse, logs)
     fill_store(store, run, k, fit, settings, logs, work)
@@ -197,7 +219,6 @@ def cached_metrics(path: Path, logs: list[str]) -> dict[str, float] | None:
 
 def main(argv: list[str] | None = None) -> int:
     from oyster.selftrain.aggregate import aggregate, check_claims, claims_markdown, markdown_tables
-    from oyster.selftrain.baselines import ABLATION_ROWS, BASELINE_ROWS, FINAL
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True, help="a benchmarks/reproduce.py --out folder")
@@ -216,31 +237,22 @@ def main(argv: list[str] | None = None) -> int:
     lines = [f"Rescored on {', '.join(args.logs)} (`benchmarks/rescore_logs.py --runs {runs}`, "
              "nothing retrained); mean ± sample std over the seeds, percent.", ""]
     every: list[dict[str, Any]] = []
-    for suite, rows in (("baselines", BASELINE_ROWS), ("ablation", ABLATION_ROWS)):
-        per_seed: dict[int, list[dict[str, Any]]] = {}
-        for sd in sorted(runs.glob(f"{suite}/seed_*"), key=lambda p: int(p.name.split("_")[1])):
-            seed = int(sd.name.split("_")[1])
-            for row in rows:
-                run = sd / row.run
-                if (args.only is not None and row.label not in args.only) or not (
-                        run / "config.yaml").is_file():
-                    continue
-                fit, settings = run_config(run, args.logs, args.num_logs)
-                k = settings.rounds if row.round == FINAL else row.round
-                cache = out / suite / sd.name / row.run / f"round_{k}.json"
-                m = cached_metrics(cache, args.logs)
-                if m is None:
-                    print(f"rescore_logs: {suite}/{sd.name}/{row.run} round {k} ({row.label})",
-                          file=sys.stderr)
-                    m = row_metrics(run.resolve(), k, fit, settings, args.logs,
-                                    out / suite / sd.name / row.run, reuse)
-                    cache.parent.mkdir(parents=True, exist_ok=True)
-                    cache.write_text(json.dumps({"logs": sorted(args.logs), "metrics": m}))
-                per_seed.setdefault(seed, []).append(
-                    {"name": row.label, "label": row.label, "run": row.run, "round": k,
-                     "metrics": m})
-        if not per_seed:
-            continue
+    per_suite: dict[str, dict[int, list[dict[str, Any]]]] = {}
+    for suite, sd, row, run in run_rows(runs, args.only):
+        fit, settings = run_config(run, args.logs, args.num_logs)
+        k = row_round(row, settings)
+        cache = out / suite / sd.name / row.run / f"round_{k}.json"
+        m = cached_metrics(cache, args.logs)
+        if m is None:
+            print(f"rescore_logs: {suite}/{sd.name}/{row.run} round {k} ({row.label})",
+                  file=sys.stderr)
+            m = row_metrics(run.resolve(), k, fit, settings, args.logs,
+                            out / suite / sd.name / row.run, reuse)
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            cache.write_text(json.dumps({"logs": sorted(args.logs), "metrics": m}))
+        per_suite.setdefault(suite, {}).setdefault(int(sd.name.split("_")[1]), []).append(
+            {"name": row.label, "label": row.label, "run": row.run, "round": k, "metrics": m})
+    for suite, per_seed in per_suite.items():
         table = aggregate(per_seed)
         every += table
         lines += [f"### {suite}", "", markdown_tables(table), ""]
