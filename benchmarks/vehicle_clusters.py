@@ -44,9 +44,11 @@ class VehicleCluster:
 
 
 def heading_error_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``|yaw_a - yaw_b|`` modulo 180°, in [0, 90] degrees (a box's heading is a line)."""
-    d = (np.asarray(a) - np.asarray(b) + np.pi / 2) % np.pi - np.pi / 2
-    return np.degrees(np.abs(d))
+    """``|yaw_a - yaw_b|`` modulo 180°, in [0, 90] degrees (a box's heading is a line):
+    :func:`oyster.metrics.box_error.yaw_error`, the box-error metric's, in degrees."""
+    from oyster.metrics.box_error import yaw_error
+
+    return np.degrees(yaw_error(a, b))
 
 
 def frame_vehicles(labeler, frame, rule, max_range: float, min_points: int

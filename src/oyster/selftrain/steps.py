@@ -261,8 +261,7 @@ def split_ignored(frames_boxes: Sequence[Boxes]) -> tuple[list[Boxes], list[Boxe
     extend or break the tracklets of the real labels, and the refiners would resize them."""
     kept, held = [], []
     for b in frames_boxes:
-        flags = (np.asarray(b["ignore"], bool) if "ignore" in b and len(b)
-                 else np.zeros(len(b), bool))
+        flags = np.asarray(b.get("ignore", np.zeros(len(b), bool)), bool)
         kept.append(b[~flags])
         held.append(b[flags])
     return kept, held
